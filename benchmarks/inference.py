@@ -1,0 +1,149 @@
+"""Inference cost of FADNetS, ESNet and ESNet-M, against this machine's FLOP floor; and the correlation op.
+
+    python benchmarks/inference.py                       # 1x3x576x960, width 1.0, fp32, CPU
+    python benchmarks/inference.py --width 0.25 --size 1 3 256 512 --device cuda --dtype bf16 --json out.json
+
+The FLOP floor of a model is its FLOPs (torch.utils.flop_counter) divided by the best throughput of a few large
+dense 3x3 convolutions measured in the same run, so `ratio` = measured time / floor is comparable across machines.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from contextlib import nullcontext
+from pathlib import Path
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import dense_conv_gflops, machine, median_ms, peak_memory_mib  # noqa: E402
+
+from esnet.models import build_model  # noqa: E402
+from esnet.ops import correlation, correlation_loop  # noqa: E402
+
+DTYPES = {"fp32": None, "bf16": torch.bfloat16}
+
+
+def count_flops(fn) -> int:
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return counter.get_total_flops()
+
+
+def bench_model(name, args, device, floor_gflops):
+    model = build_model(name, width=args.width).to(device).eval()
+    memory_format = torch.channels_last if args.channels_last else torch.contiguous_format
+    model = model.to(memory_format=memory_format)
+    b, c, h, w = args.size
+    left = torch.randn(b, c, h, w, device=device).contiguous(memory_format=memory_format)
+    right = torch.randn(b, c, h, w, device=device).contiguous(memory_format=memory_format)
+    autocast = (
+        torch.autocast(device.type, dtype=DTYPES[args.dtype]) if DTYPES[args.dtype] is not None else nullcontext()
+    )
+
+    def forward():
+        with torch.no_grad(), autocast:
+            return model(left, right)
+
+    flops = count_flops(forward)
+    ms = median_ms(forward, device, args.repeats, args.warmup)
+    peak = peak_memory_mib(forward, device)
+    floor_ms = flops / (floor_gflops * 1e6)
+    return {
+        "model": name,
+        "params": sum(p.numel() for p in model.parameters()),
+        "gflops": flops / 1e9,
+        "ms": ms,
+        "floor_ms": floor_ms,
+        "ratio_to_floor": ms / floor_ms,
+        "peak_mib": peak,
+    }
+
+
+def bench_correlation(device, floor_gflops, repeats):
+    b, c, h, w, d = 4, 256, 48, 96, 40
+    torch.manual_seed(0)
+    left = torch.randn(b, c, h, w, device=device, requires_grad=True)
+    right = torch.randn(b, c, h, w, device=device, requires_grad=True)
+    with torch.no_grad():
+        fast_ms = median_ms(lambda: correlation(left, right, d), device, repeats)
+        loop_ms = median_ms(lambda: correlation_loop(left, right, d), device, repeats)
+    grad = torch.randn(b, d, h, w, device=device)
+
+    def fwd_bwd(fn):
+        out = fn(left, right, d)
+        return torch.autograd.grad(out, (left, right), grad)
+
+    fast_fb = median_ms(lambda: fwd_bwd(correlation), device, repeats)
+    loop_fb = median_ms(lambda: fwd_bwd(correlation_loop), device, repeats)
+    with torch.no_grad():
+        diff = (correlation(left, right, d) - correlation_loop(left, right, d)).abs().max().item()
+    grad_diff = max((a - b_).abs().max().item() for a, b_ in zip(fwd_bwd(correlation), fwd_bwd(correlation_loop)))
+    floor_ms = 2 * b * d * c * h * w / (floor_gflops * 1e6)
+    return {
+        "shape": [b, c, h, w, d],
+        "fast_ms": fast_ms,
+        "loop_ms": loop_ms,
+        "speedup": loop_ms / fast_ms,
+        "floor_ms": floor_ms,
+        "ratio_to_floor": fast_ms / floor_ms,
+        "fwd_bwd_fast_ms": fast_fb,
+        "fwd_bwd_loop_ms": loop_fb,
+        "max_abs_diff": diff,
+        "max_abs_grad_diff": grad_diff,
+    }
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--models", nargs="+", default=["fadnets", "esnet", "esnet_m"])
+    p.add_argument("--width", type=float, default=1.0)
+    p.add_argument("--size", type=int, nargs=4, default=[1, 3, 576, 960], metavar=("B", "C", "H", "W"))
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--dtype", choices=sorted(DTYPES), default="fp32")
+    p.add_argument("--channels-last", action="store_true")
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--warmup", type=int, default=2)
+    p.add_argument("--skip-correlation", action="store_true")
+    p.add_argument("--json", type=Path, help="also write the results here")
+    args = p.parse_args(argv)
+    device = torch.device(args.device)
+    torch.manual_seed(0)
+
+    floor = dense_conv_gflops(device, DTYPES[args.dtype] or torch.float32)
+    print(f"machine: {machine()}; device {device}, {args.dtype}, channels_last={args.channels_last}")
+    print(f"dense 3x3 conv throughput: {floor:.0f} GFLOP/s (the FLOP floor below)")
+    results = {"machine": machine(), "args": vars(args) | {"json": str(args.json)}, "dense_gflops": floor}
+    rows = [bench_model(name, args, device, floor) for name in args.models]
+    results["models"] = rows
+    print(f"\nmodels at {'x'.join(map(str, args.size))}, width {args.width}:")
+    print(f"{'model':<8} {'params':>11} {'GFLOPs':>8} {'ms':>9} {'floor ms':>9} {'ratio':>6} {'peak MiB':>9}")
+    for r in rows:
+        print(
+            f"{r['model']:<8} {r['params']:>11,} {r['gflops']:>8.1f} {r['ms']:>9.1f} {r['floor_ms']:>9.1f} "
+            f"{r['ratio_to_floor']:>6.2f} {r['peak_mib']:>9.0f}"
+        )
+    by = {r["model"]: r for r in rows}
+    if {"fadnets", "esnet"} <= by.keys():
+        print(f"esnet / fadnets time: {by['esnet']['ms'] / by['fadnets']['ms']:.2f}")
+    if {"esnet", "esnet_m"} <= by.keys():
+        print(f"esnet_m / esnet time: {by['esnet_m']['ms'] / by['esnet']['ms']:.2f}")
+    if not args.skip_correlation:
+        c = bench_correlation(device, floor, args.repeats)
+        results["correlation"] = c
+        print(
+            f"\ncorrelation {c['shape']} (B, C, H, W, D): {c['fast_ms']:.2f} ms vs loop {c['loop_ms']:.2f} ms "
+            f"({c['speedup']:.1f}x), floor {c['floor_ms']:.2f} ms (ratio {c['ratio_to_floor']:.2f}); "
+            f"fwd+bwd {c['fwd_bwd_fast_ms']:.2f} vs {c['fwd_bwd_loop_ms']:.2f} ms; "
+            f"max |diff| {c['max_abs_diff']:.1e}, grads {c['max_abs_grad_diff']:.1e}"
+        )
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=2))
+    return results
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,19 @@
+"""The paper's networks: FADNetS (baseline), ESNet and ESNet-M.
+
+    from esnet.models import build_model, predict
+    model = build_model("esnet", width=0.25)
+    disparity = predict(model, left, right).disparity    # (B, 1, H, W), full-resolution pixels
+"""
+
+from __future__ import annotations
+
+from .inference import Prediction, predict
+from .network import ARCHITECTURES, StereoNet, StereoOutput, check_inputs
+
+
+def build_model(name: str, width: float = 1.0, max_disp: int = 192) -> StereoNet:
+    """Build `fadnets`, `esnet` or `esnet_m`; `width` scales channel counts (1.0 = the paper's model)."""
+    return StereoNet(name, width=width, max_disp=max_disp)
+
+
+__all__ = ["ARCHITECTURES", "Prediction", "StereoNet", "StereoOutput", "build_model", "check_inputs", "predict"]

@@ -1,0 +1,91 @@
+"""Building blocks shared by FADNetS, ESNet and ESNet-M (DESIGN section 3)."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+def conv(cin: int, cout: int, kernel: int, stride: int = 1) -> nn.Sequential:
+    """Conv2d with bias + LeakyReLU(0.1), no BatchNorm (used only for conv1)."""
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, kernel, stride, (kernel - 1) // 2, bias=True), nn.LeakyReLU(0.1, inplace=True)
+    )
+
+
+class ResBlock(nn.Module):
+    """conv3x3(stride)-BN-ReLU-conv3x3-BN plus a (1x1 conv + BN) shortcut when the shape changes, then ReLU.
+
+    The convolutions keep their biases despite the BN that follows: the authors' parameter counts include them.
+    """
+
+    def __init__(self, cin: int, cout: int, stride: int = 1) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(cin, cout, 3, stride, 1, bias=True)
+        self.bn1 = nn.BatchNorm2d(cout)
+        self.conv2 = nn.Conv2d(cout, cout, 3, 1, 1, bias=True)
+        self.bn2 = nn.BatchNorm2d(cout)
+        self.shortcut = None
+        if stride != 1 or cin != cout:
+            self.shortcut = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=True), nn.BatchNorm2d(cout))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        out = F.relu(self.bn1(self.conv1(x)), inplace=True)
+        out = self.bn2(self.conv2(out))
+        skip = x if self.shortcut is None else self.shortcut(x)
+        return F.relu(out + skip, inplace=True)
+
+
+class Deconv(nn.Module):
+    """ConvTranspose2d(4, stride 2, pad 1, no bias) + LeakyReLU(0.1): doubles H and W."""
+
+    def __init__(self, cin: int, cout: int) -> None:
+        super().__init__()
+        self.up = nn.ConvTranspose2d(cin, cout, 4, 2, 1, bias=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.leaky_relu(self.up(x), 0.1, inplace=True)
+
+
+class IConv(nn.ConvTranspose2d):
+    """The authors' stride-1 3x3 ConvTranspose2d ("iconv"), run as the equivalent ordinary convolution.
+
+    A stride-1 transposed convolution equals a convolution with the kernel flipped in space and its in/out axes
+    swapped. PyTorch's CPU path does not hand ConvTranspose2d to oneDNN, so running it as conv2d is much faster;
+    the parameter stays in ConvTranspose2d layout (cin, cout, 3, 3) so state dicts are unchanged.
+    """
+
+    def __init__(self, cin: int, cout: int) -> None:
+        super().__init__(cin, cout, 3, 1, 1, bias=True)
+
+    def forward(self, x: torch.Tensor, output_size=None) -> torch.Tensor:  # noqa: ARG002 - signature of the base
+        weight = self.weight.transpose(0, 1).flip(2, 3)
+        return F.conv2d(x, weight, self.bias, 1, 1)
+
+
+def predict(cin: int, cout: int = 1) -> nn.Conv2d:
+    """Disparity head: Conv2d 3x3, no bias, no activation."""
+    return nn.Conv2d(cin, cout, 3, 1, 1, bias=False)
+
+
+def upflow() -> nn.ConvTranspose2d:
+    """Learned 2x upsampling of a 1-channel disparity map (values stay full-resolution pixels)."""
+    return nn.ConvTranspose2d(1, 1, 4, 2, 1, bias=False)
+
+
+def upsample_to(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """Bilinear resize (align_corners=True) of x to like's H and W; values are not rescaled."""
+    return F.interpolate(x, size=like.shape[-2:], mode="bilinear", align_corners=True)
+
+
+def init_weights(module: nn.Module) -> None:
+    """Kaiming-normal conv weights and zero biases, as the authors initialise."""
+    for m in module.modules():
+        if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)) or type(m).__name__ == "DeformConv2d":
+            nn.init.kaiming_normal_(m.weight)
+            if getattr(m, "bias", None) is not None:
+                nn.init.zeros_(m.bias)
+        elif isinstance(m, nn.BatchNorm2d):
+            nn.init.ones_(m.weight)
+            nn.init.zeros_(m.bias)

@@ -1,0 +1,44 @@
+"""Inference at any image size: pad to a multiple of 64, predict, crop back."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from .network import StereoNet, check_inputs
+
+MULTIPLE = 64
+
+
+@dataclass
+class Prediction:
+    """disparity: (B, 1, H, W) full-resolution pixels. mask_prob: ESNet-M's occlusion probability at full
+    resolution, (B, 1, H, W) in [0, 1] (sigmoid of the finest mask logits), else None."""
+
+    disparity: torch.Tensor
+    mask_prob: torch.Tensor | None = None
+
+
+@torch.no_grad()
+def predict(model: StereoNet, left: torch.Tensor, right: torch.Tensor) -> Prediction:
+    """Run `model` in eval mode on ImageNet-normalised (B, 3, H, W) views of any H and W.
+
+    Pads bottom and right with edge replication to the next multiple of 64 (edge values keep the border
+    statistics closer to the image than zeros) and crops the result back to H x W. Restores the train/eval mode.
+    """
+    check_inputs(left, right)
+    h, w = left.shape[-2:]
+    pad = (0, -w % MULTIPLE, 0, -h % MULTIPLE)
+    if any(pad):
+        left, right = F.pad(left, pad, mode="replicate"), F.pad(right, pad, mode="replicate")
+    was_training = model.training
+    model.eval()
+    try:
+        out = model(left, right)
+    finally:
+        model.train(was_training)
+    disparity = out.disparity[..., :h, :w]
+    mask = None if out.mask_logits is None else torch.sigmoid(out.mask_logits[0][..., :h, :w])
+    return Prediction(disparity=disparity, mask_prob=mask)
