@@ -69,7 +69,9 @@ def machine() -> str:
         cpu = names[0] if names else cpu
     except OSError:
         pass
-    return f"{cpu}, {torch.get_num_threads()} torch threads, torch {torch.__version__}, Python {platform.python_version()}"
+    return (
+        f"{cpu}, {torch.get_num_threads()} torch threads, torch {torch.__version__}, Python {platform.python_version()}"
+    )
 
 
 def dense_conv_gflops(device: torch.device, dtype: torch.dtype = torch.float32, repeats: int = 5) -> float:

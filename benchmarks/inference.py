@@ -20,9 +20,9 @@ from torch.utils.flop_counter import FlopCounterMode
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import dense_conv_gflops, machine, median_ms, peak_memory_mib  # noqa: E402
+from esnet.ops import correlation, correlation_loop  # noqa: E402
 
 from esnet.models import build_model  # noqa: E402
-from esnet.ops import correlation, correlation_loop  # noqa: E402
 
 DTYPES = {"fp32": None, "bf16": torch.bfloat16}
 
@@ -81,7 +81,9 @@ def bench_correlation(device, floor_gflops, repeats):
     loop_fb = median_ms(lambda: fwd_bwd(correlation_loop), device, repeats)
     with torch.no_grad():
         diff = (correlation(left, right, d) - correlation_loop(left, right, d)).abs().max().item()
-    grad_diff = max((a - b_).abs().max().item() for a, b_ in zip(fwd_bwd(correlation), fwd_bwd(correlation_loop)))
+    grad_diff = max(
+        (a - b_).abs().max().item() for a, b_ in zip(fwd_bwd(correlation), fwd_bwd(correlation_loop), strict=True)
+    )
     floor_ms = 2 * b * d * c * h * w / (floor_gflops * 1e6)
     return {
         "shape": [b, c, h, w, d],

@@ -1,8 +1,8 @@
 """The paper's networks: FADNetS (baseline), ESNet and ESNet-M.
 
-    from esnet.models import build_model, predict
-    model = build_model("esnet", width=0.25)
-    disparity = predict(model, left, right).disparity    # (B, 1, H, W), full-resolution pixels
+from esnet.models import build_model, predict
+model = build_model("esnet", width=0.25)
+disparity = predict(model, left, right).disparity    # (B, 1, H, W), full-resolution pixels
 """
 
 from __future__ import annotations

@@ -145,6 +145,4 @@ def check_inputs(left: torch.Tensor, right: torch.Tensor, multiple: int = 1) -> 
         raise ValueError(f"right must have the shape of left {tuple(left.shape)}, got {tuple(right.shape)}")
     h, w = left.shape[-2:]
     if h % multiple or w % multiple:
-        raise ValueError(
-            f"H and W must be multiples of {multiple}, got {h}x{w}; use esnet.models.predict, which pads"
-        )
+        raise ValueError(f"H and W must be multiples of {multiple}, got {h}x{w}; use esnet.models.predict, which pads")
