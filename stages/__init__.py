@@ -1,1 +1,1 @@
-"""stages."""
+"""Stage kinds (pretrain, train, finetune, evaluate, benchmark) behind one small contract (stages.base)."""

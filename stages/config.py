@@ -1,0 +1,136 @@
+"""Typed stage configuration, validated once at the boundary (pydantic), then trusted inside the stages.
+
+Every field of a stage config except its `runtime` block changes the stage's result and so enters its key; the
+`runtime` block (device, workers, log and checkpoint cadence, progress) never does.
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+N_SCALES = 7
+
+
+def check_name(name: str, what: str = "name") -> str:
+    """Names become folder and run names: letters, digits, `_`, `.`, `-`; no separators, `..` or control chars."""
+    if not isinstance(name, str) or not NAME_RE.match(name) or ".." in name:
+        raise ValueError(
+            f"invalid {what} {name!r}: use 1-64 letters, digits, '_', '.' or '-', starting with a letter or digit"
+        )
+    return name
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class ModelConfig(Strict):
+    """The network trained by every stage of a pipeline."""
+
+    arch: Literal["fadnets", "esnet", "esnet_m"] = "esnet"
+    width: Annotated[float, Field(gt=0, le=4)] = 1.0
+    max_disp: Annotated[int, Field(gt=0, le=1024)] = 192
+
+
+class Runtime(Strict):
+    """How a stage runs, not what it computes: never part of the stage key."""
+
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    channels_last: bool = False
+    compile: bool = False
+    num_workers: Annotated[int, Field(ge=0, le=64)] = 1
+    log_every: Annotated[int, Field(ge=1)] = 10
+    checkpoint_every: Annotated[int, Field(ge=1)] = 100
+    progress: bool = True
+    threads: Annotated[int, Field(ge=0, le=512)] = 0  # 0 = torch's default
+
+
+class DataRef(Strict):
+    """A dataset of the pipeline and a split of it, written `name` or `name:split` in YAML."""
+
+    dataset: str
+    split: str | None = None
+
+    @classmethod
+    def parse(cls, value: object) -> DataRef:
+        if isinstance(value, DataRef):
+            return value
+        if isinstance(value, dict):
+            return cls(**value)
+        if not isinstance(value, str) or not value:
+            raise ValueError("expected a dataset name, optionally with a split: `name` or `name:split`")
+        name, _, split = value.partition(":")
+        return cls(dataset=check_name(name, "dataset name"), split=split or None)
+
+    def __str__(self) -> str:
+        return self.dataset if self.split is None else f"{self.dataset}:{self.split}"
+
+
+def _data_ref(value: object) -> DataRef:
+    return DataRef.parse(value)
+
+
+class LRRule(Strict):
+    """`constant`; `halve_every` N epochs; or `step`: multiply by `factor` once `at_epoch` is reached."""
+
+    rule: Literal["constant", "halve_every", "step"] = "constant"
+    every: Annotated[int, Field(gt=0)] | None = None
+    at_epoch: Annotated[int, Field(gt=0)] | None = None
+    factor: Annotated[float, Field(gt=0, le=1)] = 0.1
+
+    @model_validator(mode="after")
+    def _fields_for_rule(self) -> LRRule:
+        if self.rule == "halve_every" and self.every is None:
+            raise ValueError("lr rule 'halve_every' needs `every: N` (epochs)")
+        if self.rule == "step" and self.at_epoch is None:
+            raise ValueError("lr rule 'step' needs `at_epoch: E`")
+        return self
+
+    def factor_at(self, epoch: int) -> float:
+        """LR multiplier in (0-based) epoch `epoch` of a round."""
+        if self.rule == "halve_every":
+            return 0.5 ** (epoch // self.every)
+        if self.rule == "step":
+            return self.factor if epoch >= self.at_epoch else 1.0
+        return 1.0
+
+
+class Round(Strict):
+    """One round of multi-round training: loss weights for pr0..pr6, a length, an LR rule (restarting each round)."""
+
+    weights: list[Annotated[float, Field(ge=0)]]
+    epochs: Annotated[int, Field(gt=0, le=100_000)] | None = None
+    iterations: Annotated[int, Field(gt=0, le=100_000_000)] | None = None
+    lr_rule: LRRule = LRRule()
+
+    @field_validator("weights")
+    @classmethod
+    def _seven_weights(cls, w: list[float]) -> list[float]:
+        if len(w) != N_SCALES:
+            raise ValueError(f"expected {N_SCALES} weights (pr0..pr6), got {len(w)}")
+        if not any(x > 0 for x in w):
+            raise ValueError("at least one weight must be > 0")
+        return w
+
+    @model_validator(mode="after")
+    def _one_length(self) -> Round:
+        if (self.epochs is None) == (self.iterations is None):
+            raise ValueError("a round needs exactly one of `epochs` or `iterations`")
+        return self
+
+
+Crop = tuple[Annotated[int, Field(gt=0, le=8192)], Annotated[int, Field(gt=0, le=8192)]]
+
+
+class StageConfig(Strict):
+    """Fields shared by every stage kind."""
+
+    runtime: Runtime = Runtime()
+
+    def key_fields(self) -> dict:
+        """The canonical, result-changing part of the config (JSON-ready)."""
+        return self.model_dump(mode="json", exclude={"runtime"})

@@ -1,0 +1,160 @@
+"""Configs of the stage kinds (one model per kind). Defaults follow the paper (DESIGN section 5)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import Field, field_validator, model_validator
+
+from .config import Crop, DataRef, LRRule, Round, StageConfig, Strict, _data_ref
+from .schedule import PRESETS, preset_lr, preset_rounds
+
+Ref = Annotated[DataRef, Field(description="`name` or `name:split` of a pipeline dataset")]
+
+
+class _DataFields(StageConfig):
+    data: DataRef
+    val: DataRef | None = None
+    val_pairs: Annotated[int, Field(gt=0)] | None = None  # cap on validation pairs (all by default)
+
+    @field_validator("data", "val", mode="before")
+    @classmethod
+    def _ref(cls, v):
+        return None if v is None else _data_ref(v)
+
+
+class _Optimisation(_DataFields):
+    batch_size: Annotated[int, Field(gt=0, le=4096)] = 4
+    crop: Crop = (256, 512)
+    kitti_crop_rule: bool | None = None  # None: on for kitti2015 data (y in [H/4, H - h])
+    jitter: Annotated[float, Field(ge=0, le=1)] = 0.4
+    on_bad_sample: Literal["error", "skip"] = "error"
+    amp: Literal["off", "bf16"] = "off"
+
+    @field_validator("crop")
+    @classmethod
+    def _crop_multiple(cls, crop: tuple[int, int]) -> tuple[int, int]:
+        if crop[0] % 64 or crop[1] % 64:
+            raise ValueError(f"crop {list(crop)} must be multiples of 64 (the network's stride), e.g. [256, 512]")
+        return crop
+
+
+class TrainConfig(_Optimisation):
+    """Supervised multi-round training: `preset` (optionally bounded by `iterations_per_round`) or `rounds`."""
+
+    preset: Literal["sceneflow", "drivingstereo", "kitti"] | None = None
+    rounds: list[Round] | None = None
+    iterations_per_round: Annotated[int, Field(gt=0)] | None = None
+    lr: Annotated[float, Field(gt=0, le=1)] | None = None
+
+    @model_validator(mode="after")
+    def _schedule(self) -> TrainConfig:
+        if (self.preset is None) == (self.rounds is None):
+            raise ValueError(f"give exactly one of `preset` ({', '.join(PRESETS)}) or explicit `rounds`")
+        if self.rounds is not None and not self.rounds:
+            raise ValueError("`rounds` is empty: give at least one round")
+        if self.rounds is not None and self.iterations_per_round is not None:
+            raise ValueError("`iterations_per_round` bounds a preset's rounds; with `rounds`, set `iterations` there")
+        return self
+
+    def resolved_rounds(self) -> list[Round]:
+        if self.rounds is not None:
+            return list(self.rounds)
+        return preset_rounds(self.preset, self.iterations_per_round)
+
+    def resolved_lr(self) -> float:
+        if self.lr is not None:
+            return self.lr
+        return preset_lr(self.preset) if self.preset else 1e-4
+
+
+class FinetuneConfig(TrainConfig):
+    """`train` with the KITTI preset by default."""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _default_preset(cls, data):
+        if isinstance(data, dict) and "preset" not in data and "rounds" not in data:
+            data = {**data, "preset": "kitti"}
+        return data
+
+
+class UnsupervisedLoss(Strict):
+    """Mirror of esnet.losses.UnsupervisedLossConfig (paper defaults; MonoDepth2 where the paper is silent)."""
+
+    alpha: Annotated[float, Field(ge=0, le=1)] = 0.85
+    lambda_pe: Annotated[float, Field(ge=0)] = 5.0
+    lambda_sm: Annotated[float, Field(ge=0)] = 0.1
+    scales: Annotated[int, Field(ge=1, le=7)] = 4
+    ssim_window: Annotated[int, Field(ge=3, le=11)] = 3
+    upsample_to_full: bool = True
+    normalize_disparity: bool = True
+    smooth_scale_weighting: bool = False
+    padding: Literal["border", "zeros"] = "border"
+
+
+class PretrainConfig(_Optimisation):
+    """Unsupervised photometric pre-training: needs no ground truth (`val`, if given, reports EPE)."""
+
+    epochs: Annotated[int, Field(gt=0, le=100_000)] | None = None
+    iterations: Annotated[int, Field(gt=0, le=100_000_000)] | None = None
+    lr: Annotated[float, Field(gt=0, le=1)] = 1e-4
+    lr_rule: LRRule = LRRule()
+    loss: UnsupervisedLoss = UnsupervisedLoss()
+
+    @model_validator(mode="before")
+    @classmethod
+    def _default_length(cls, data):
+        if isinstance(data, dict) and data.get("epochs") is None and data.get("iterations") is None:
+            data = {**data, "epochs": 30}  # the paper's 30 epochs
+        return data
+
+    @model_validator(mode="after")
+    def _one_length(self) -> PretrainConfig:
+        if self.epochs is not None and self.iterations is not None:
+            raise ValueError("give one of `epochs` or `iterations`, not both")
+        return self
+
+    def as_round(self) -> Round:
+        """Pre-training as a single round (weights unused by the photometric loss)."""
+        return Round(
+            weights=[1, 1, 1, 1, 0, 0, 0], epochs=self.epochs, iterations=self.iterations, lr_rule=self.lr_rule
+        )
+
+
+class EvaluateConfig(_DataFields):
+    """DisparityMetrics over a dataset split, plus a few visualisations."""
+
+    max_pairs: Annotated[int, Field(gt=0)] | None = None
+    visualize: Annotated[int, Field(ge=0, le=100)] = 4
+
+
+class BenchmarkConfig(StageConfig):
+    """Inference time, FLOPs and peak memory of the stage's model."""
+
+    size: tuple[int, int, int, int] = (1, 3, 576, 960)
+    repeats: Annotated[int, Field(gt=0, le=1000)] = 5
+    warmup: Annotated[int, Field(ge=0, le=100)] = 2
+    dtype: Literal["fp32", "bf16"] = "fp32"
+
+    @field_validator("size")
+    @classmethod
+    def _size(cls, size):
+        b, c, h, w = size
+        if b < 1 or c != 3 or not (1 <= h <= 8192 and 1 <= w <= 8192):
+            raise ValueError(f"size {list(size)} must be [B >= 1, 3, H, W] with H, W in 1..8192")
+        return size
+
+
+# kind -> config model; the registry in stages.base maps the same names to runnable kinds.
+KIND_CONFIGS: dict[str, type[StageConfig]] = {
+    "pretrain": PretrainConfig,
+    "train": TrainConfig,
+    "finetune": FinetuneConfig,
+    "evaluate": EvaluateConfig,
+    "benchmark": BenchmarkConfig,
+}
+# Kinds whose `data` must carry ground truth (pretrain needs none; its `val` is optional).
+NEEDS_GROUND_TRUTH = {"train", "finetune", "evaluate"}
+# Kinds that produce weights a downstream stage can start from.
+TRAINS = {"pretrain", "train", "finetune"}

@@ -1,0 +1,35 @@
+"""Round presets of the paper's multi-round training (DESIGN section 5) and their resolution into rounds."""
+
+from __future__ import annotations
+
+from .config import LRRule, Round
+
+ROUND_WEIGHTS = [
+    [0.32, 0.16, 0.08, 0.04, 0.02, 0.01, 0.005],
+    [0.6, 0.32, 0.08, 0.04, 0.02, 0.01, 0.005],
+    [0.8, 0.16, 0.04, 0.02, 0.01, 0.005, 0.0025],
+    [1.0, 0, 0, 0, 0, 0, 0],
+]
+
+# preset -> (epochs per round, LR rule, default lr)
+PRESETS: dict[str, tuple[list[int], LRRule, float]] = {
+    "sceneflow": ([20, 20, 20, 30], LRRule(rule="halve_every", every=10), 1e-4),
+    "drivingstereo": ([7, 7, 7, 10], LRRule(rule="constant"), 1e-4),
+    "kitti": ([1200, 1200, 1200], LRRule(rule="step", at_epoch=600, factor=0.1), 1e-5),
+}
+
+
+def preset_rounds(preset: str, iterations: int | None = None) -> list[Round]:
+    """The preset's rounds; with `iterations`, each round is bounded by that many iterations instead of epochs
+    (for small runs), keeping its weights and LR rule."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}: expected one of {', '.join(PRESETS)}")
+    epochs, rule, _ = PRESETS[preset]
+    return [
+        Round(weights=w, epochs=None if iterations else e, iterations=iterations, lr_rule=rule)
+        for w, e in zip(ROUND_WEIGHTS, epochs, strict=False)
+    ]
+
+
+def preset_lr(preset: str) -> float:
+    return PRESETS[preset][2]
