@@ -7,6 +7,7 @@ disparity = predict(model, left, right).disparity    # (B, 1, H, W), full-resolu
 
 from __future__ import annotations
 
+from .checkpoint import CheckpointLoadError, load_model, read_checkpoint, save_model
 from .inference import Prediction, predict
 from .network import ARCHITECTURES, StereoNet, StereoOutput, check_inputs
 
@@ -16,4 +17,16 @@ def build_model(name: str, width: float = 1.0, max_disp: int = 192) -> StereoNet
     return StereoNet(name, width=width, max_disp=max_disp)
 
 
-__all__ = ["ARCHITECTURES", "Prediction", "StereoNet", "StereoOutput", "build_model", "check_inputs", "predict"]
+__all__ = [
+    "ARCHITECTURES",
+    "CheckpointLoadError",
+    "Prediction",
+    "StereoNet",
+    "StereoOutput",
+    "build_model",
+    "check_inputs",
+    "load_model",
+    "predict",
+    "read_checkpoint",
+    "save_model",
+]
