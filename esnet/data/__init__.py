@@ -1,5 +1,15 @@
 """Stereo data: file formats (io), datasets and training/evaluation transforms."""
 
+from esnet.data.datasets import (
+    DATASET_KINDS,
+    KITTI2015,
+    KITTI2015_VAL_INDICES,
+    DrivingStereo,
+    Middlebury2014,
+    SceneFlow,
+    StereoDataset,
+    build_dataset,
+)
 from esnet.data.io import (
     DataError,
     read_disparity_png,
@@ -11,13 +21,39 @@ from esnet.data.io import (
     write_mask_png,
     write_pfm,
 )
+from esnet.data.transforms import (
+    EvalTransform,
+    TrainTransform,
+    color_jitter,
+    denormalize,
+    normalize,
+    pad_to_multiple,
+    random_crop,
+    unpad,
+)
 
 __all__ = [
+    "DATASET_KINDS",
+    "KITTI2015",
+    "KITTI2015_VAL_INDICES",
     "DataError",
+    "DrivingStereo",
+    "EvalTransform",
+    "Middlebury2014",
+    "SceneFlow",
+    "StereoDataset",
+    "TrainTransform",
+    "build_dataset",
+    "color_jitter",
+    "denormalize",
+    "normalize",
+    "pad_to_multiple",
+    "random_crop",
     "read_disparity_png",
     "read_image",
     "read_mask_png",
     "read_pfm",
+    "unpad",
     "write_disparity_png",
     "write_image",
     "write_mask_png",

@@ -133,8 +133,7 @@ def read_pfm(path: str | os.PathLike) -> np.ndarray:
         extra = data[start : len(data) - expected]
         if extra.strip():
             raise DataError(
-                f"{path}: PFM holds {available} data bytes, header says {expected} "
-                f"({width}x{height}x{channels})"
+                f"{path}: PFM holds {available} data bytes, header says {expected} ({width}x{height}x{channels})"
             )
         start = len(data) - expected
     dtype = "<f4" if scale < 0 else ">f4"

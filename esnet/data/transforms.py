@@ -1,0 +1,249 @@
+"""Training/evaluation transforms for raw stereo samples.
+
+All randomness comes from an explicit ``np.random.Generator`` argument (never the global RNG), and
+each call draws a fixed number of values in a fixed order, so a resumed run that restores the
+generator state reproduces the same augmentation exactly.
+
+Conventions: raw samples hold numpy (H, W, 3) uint8 images and (H, W) float32/bool maps (see
+``esnet.data.datasets``); transform outputs hold torch tensors, images (3, h, w) and maps (1, h, w).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import cv2
+import numpy as np
+import torch
+
+__all__ = [
+    "IMAGENET_MEAN",
+    "IMAGENET_STD",
+    "EvalTransform",
+    "TrainTransform",
+    "color_jitter",
+    "denormalize",
+    "normalize",
+    "pad_to_multiple",
+    "random_crop",
+    "unpad",
+]
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+_MEAN = np.asarray(IMAGENET_MEAN, np.float32)
+_STD = np.asarray(IMAGENET_STD, np.float32)
+_MASK_KEYS = ("valid", "valid_noc", "occlusion", "fg")
+_LUMA = (0.299, 0.587, 0.114)  # the weights cv2's RGB2GRAY uses
+
+
+def _spatial_keys(sample: Mapping) -> list[str]:
+    hw = sample["left"].shape[:2]
+    return [k for k, v in sample.items() if isinstance(v, np.ndarray) and v.ndim >= 2 and v.shape[:2] == hw]
+
+
+def random_crop(sample: Mapping, size: tuple[int, int], rng: np.random.Generator, kitti_rule: bool = False) -> dict:
+    """Crop every (H, W[, C]) array of ``sample`` to ``size = (h, w)`` at the same random offset.
+
+    The offset is y uniform in [0, H - h] (KITTI rule: [H // 4, H - h], falling back to [0, H - h]
+    when the image is too short for it) and x uniform in [0, W - w]; y then x are always drawn.
+    An image smaller than the crop is zero-padded at the bottom/right (images 0 = black, disparity 0,
+    masks False, so padded pixels are invalid); zeros rather than edge replication so that no fake
+    texture is created for the photometric loss to match. Non-array entries are copied unchanged.
+    """
+    h, w = int(size[0]), int(size[1])
+    H, W = sample["left"].shape[:2]
+    lo_y = min(H // 4, max(H - h, 0)) if kitti_rule else 0
+    y = int(rng.integers(lo_y, max(H - h, 0) + 1))
+    x = int(rng.integers(0, max(W - w, 0) + 1))
+    out = dict(sample)
+    for key in _spatial_keys(sample):
+        v = sample[key][y : y + h, x : x + w]
+        if v.shape[0] < h or v.shape[1] < w:
+            padded = np.zeros((h, w) + v.shape[2:], v.dtype)
+            padded[: v.shape[0], : v.shape[1]] = v
+            v = padded
+        out[key] = v
+    return out
+
+
+def color_jitter(
+    image: np.ndarray,
+    rng: np.random.Generator,
+    brightness: float = 0.4,
+    contrast: float = 0.4,
+    saturation: float = 0.4,
+) -> np.ndarray:
+    """Random brightness, contrast and saturation on one (H, W, 3) RGB image.
+
+    Input uint8 (0..255) or float in [0, 1]; returns float32 (H, W, 3) in [0, 1]. Factors are drawn
+    uniform in [max(0, 1 - b), 1 + b] (three draws, always, in this order) and applied in the fixed
+    order brightness, contrast, saturation (torchvision randomises the order; we do not), clipping
+    to [0, 1] after each step. Contrast blends with the mean luminance of the image, saturation with
+    the per-pixel luminance (0.299 R + 0.587 G + 0.114 B). Call once per view for independent jitter.
+    """
+    fb, fc, fs = (float(rng.uniform(max(0.0, 1.0 - s), 1.0 + s)) for s in (brightness, contrast, saturation))
+    # One float32 copy; the uint8 -> [0, 1] scaling is folded into the brightness factor.
+    img = np.array(image, dtype=np.float32, copy=True)
+    img *= fb / 255.0 if image.dtype == np.uint8 else fb
+    np.clip(img, 0.0, 1.0, out=img)
+    # contrast: blend with the mean grey level (luminance is linear, so it is the weighted channel mean)
+    mean = float(np.dot(cv2.mean(img)[:3], _LUMA))
+    img *= fc
+    img += (1.0 - fc) * mean
+    np.clip(img, 0.0, 1.0, out=img)
+    # saturation: blend with the per-pixel grey image (cv2 does the 3-channel blend in one SIMD pass)
+    grey = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    img = cv2.addWeighted(img, fs, cv2.merge((grey, grey, grey)), 1.0 - fs, 0.0)
+    np.clip(img, 0.0, 1.0, out=img)
+    return img
+
+
+def _to_unit_float(image: np.ndarray, copy: bool = False) -> np.ndarray:
+    if image.dtype == np.uint8:
+        return image.astype(np.float32) * np.float32(1.0 / 255.0)
+    return np.array(image, dtype=np.float32, copy=copy or image.dtype != np.float32)
+
+
+def normalize(image):
+    """ImageNet normalisation of RGB in [0, 1] (uint8 input is divided by 255 first).
+
+    numpy: (..., H, W, 3) channel-last; torch: (..., 3, H, W) channel-first. Returns float32.
+    """
+    if isinstance(image, torch.Tensor):
+        x = image.float() / 255.0 if image.dtype == torch.uint8 else image.float()
+        mean = torch.tensor(IMAGENET_MEAN, dtype=x.dtype, device=x.device).view(3, 1, 1)
+        std = torch.tensor(IMAGENET_STD, dtype=x.dtype, device=x.device).view(3, 1, 1)
+        return (x - mean) / std
+    x = _to_unit_float(np.asarray(image))
+    return (x - _MEAN) / _STD
+
+
+def denormalize(image):
+    """Inverse of :func:`normalize`: back to RGB in [0, 1] (not clipped), same layout as the input."""
+    if isinstance(image, torch.Tensor):
+        mean = torch.tensor(IMAGENET_MEAN, dtype=image.dtype, device=image.device).view(3, 1, 1)
+        std = torch.tensor(IMAGENET_STD, dtype=image.dtype, device=image.device).view(3, 1, 1)
+        return image * std + mean
+    x = np.asarray(image, dtype=np.float32)
+    return x * _STD + _MEAN
+
+
+def pad_to_multiple(
+    tensor: torch.Tensor, multiple: int = 64, mode: str = "replicate"
+) -> tuple[torch.Tensor, tuple[int, int]]:
+    """Pad the last two dims (H, W) at the bottom/right up to multiples of ``multiple``.
+
+    ``mode="replicate"`` repeats the last row/column (avoids a hard artificial edge the network would
+    respond to), ``"constant"`` pads with zeros; any dtype and leading dims work. Returns
+    ``(padded, (pad_bottom, pad_right))``; :func:`unpad` crops back.
+    """
+    if mode not in ("replicate", "constant"):
+        raise ValueError(f"mode must be 'replicate' or 'constant', got {mode!r}")
+    H, W = tensor.shape[-2:]
+    ph, pw = (-H) % multiple, (-W) % multiple
+    if ph == 0 and pw == 0:
+        return tensor, (0, 0)
+    if mode == "constant":
+        out = tensor.new_zeros(*tensor.shape[:-2], H + ph, W + pw)
+        out[..., :H, :W] = tensor
+        return out, (ph, pw)
+    dev = tensor.device
+    rows = torch.arange(H + ph, device=dev).clamp_(max=H - 1)
+    cols = torch.arange(W + pw, device=dev).clamp_(max=W - 1)
+    return tensor.index_select(-2, rows).index_select(-1, cols), (ph, pw)
+
+
+def unpad(tensor: torch.Tensor, padding: tuple[int, int]) -> torch.Tensor:
+    """Crop the bottom/right ``padding = (pad_bottom, pad_right)`` added by :func:`pad_to_multiple`."""
+    ph, pw = padding
+    H, W = tensor.shape[-2:]
+    return tensor[..., : H - ph, : W - pw]
+
+
+def _chw(img: np.ndarray, scale, offset) -> torch.Tensor:
+    """(H, W, 3) uint8/float -> contiguous float32 (3, H, W) holding ``img[..., c] * scale[c] + offset[c]``.
+
+    Writes through a transposed view with (3, 1, 1) factors: numpy broadcasting over a size-3 last
+    axis (the obvious ``(x - mean) / std`` on HWC) is several times slower at Scene Flow crop sizes.
+    """
+    out = np.empty((3, *img.shape[:2]), np.float32)
+    np.multiply(img.transpose(2, 0, 1), np.asarray(scale, np.float32)[:, None, None], out=out, dtype=np.float32)
+    if any(offset):
+        out += np.asarray(offset, np.float32)[:, None, None]
+    return torch.from_numpy(out)
+
+
+_UNIT = (1.0 / 255.0,) * 3
+_NO_OFFSET = (0.0, 0.0, 0.0)
+_NORM_SCALE = tuple(1.0 / s for s in IMAGENET_STD)
+_NORM_OFFSET = tuple(-m / s for m, s in zip(IMAGENET_MEAN, IMAGENET_STD, strict=True))
+
+
+def _normalized_chw(img: np.ndarray) -> torch.Tensor:
+    """ImageNet-normalised (3, H, W) float32 from (H, W, 3) uint8 or [0, 1] float."""
+    k = 1.0 / 255.0 if img.dtype == np.uint8 else 1.0
+    return _chw(img, tuple(k * s for s in _NORM_SCALE), _NORM_OFFSET)
+
+
+def _map_tensor(m: np.ndarray, dtype) -> torch.Tensor:
+    """(H, W) -> contiguous (1, H, W)."""
+    return torch.from_numpy(np.ascontiguousarray(m, dtype=dtype)[None])
+
+
+def _to_tensors(sample: Mapping, left: np.ndarray, right: np.ndarray) -> dict:
+    """Common output packing; ``left``/``right`` are the (jittered) views to normalise, (H, W, 3)."""
+    out = {
+        "id": sample["id"],
+        "left": _normalized_chw(left),
+        "right": _normalized_chw(right),
+        "left_img": _chw(sample["left"], _UNIT, _NO_OFFSET),
+        "right_img": _chw(sample["right"], _UNIT, _NO_OFFSET),
+    }
+    if "disparity" in sample:
+        out["disparity"] = _map_tensor(sample["disparity"], np.float32)
+    for key in _MASK_KEYS:
+        if key in sample:
+            out[key] = _map_tensor(sample[key], bool)
+    return out
+
+
+class TrainTransform:
+    """Random crop, per-view colour jitter, ImageNet normalisation; ``(raw_sample, rng) -> tensors``.
+
+    Output: ``left``/``right`` float32 (3, h, w) jittered + normalised (network input);
+    ``left_img``/``right_img`` float32 (3, h, w) in [0, 1], cropped but not jittered (photometric loss);
+    ``disparity`` float32 (1, h, w) and ``valid`` bool (1, h, w) when present; ``valid_noc``,
+    ``occlusion``, ``fg`` bool (1, h, w) when present; ``id`` str. RNG draws: crop y, x, then three
+    jitter factors for the left view, then three for the right view.
+    """
+
+    def __init__(self, crop: tuple[int, int], jitter: float = 0.4, kitti_rule: bool = False) -> None:
+        self.crop = (int(crop[0]), int(crop[1]))
+        self.jitter = float(jitter)
+        self.kitti_rule = bool(kitti_rule)
+
+    def __call__(self, sample: Mapping, rng: np.random.Generator) -> dict:
+        s = random_crop(sample, self.crop, rng, kitti_rule=self.kitti_rule)
+        views = []
+        for key in ("left", "right"):
+            img = color_jitter(s[key], rng, self.jitter, self.jitter, self.jitter) if self.jitter > 0 else s[key]
+            views.append(img)
+        return _to_tensors(s, *views)
+
+    def __repr__(self) -> str:
+        return f"TrainTransform(crop={self.crop}, jitter={self.jitter}, kitti_rule={self.kitti_rule})"
+
+
+class EvalTransform:
+    """Like :class:`TrainTransform` without crop or jitter (full-size tensors, no randomness).
+
+    ``rng`` is accepted and ignored so both transforms share one call signature. Padding to a
+    multiple of 64 is left to the evaluator (:func:`pad_to_multiple`), which knows the network.
+    """
+
+    def __call__(self, sample: Mapping, rng: np.random.Generator | None = None) -> dict:
+        return _to_tensors(sample, sample["left"], sample["right"])
+
+    def __repr__(self) -> str:
+        return "EvalTransform()"
