@@ -127,10 +127,10 @@ def test_predict_pads_and_crops_odd_sizes(name, size):
     assert pred.disparity.shape == (1, 1, h, w)
     assert model.training  # restored
     if name == "esnet_m":
-        assert pred.mask_prob.shape == (1, 1, h, w)
-        assert ((pred.mask_prob >= 0) & (pred.mask_prob <= 1)).all()
+        assert pred.visibility.shape == (1, 1, h, w)
+        assert ((pred.visibility >= 0) & (pred.visibility <= 1)).all()
     else:
-        assert pred.mask_prob is None
+        assert pred.visibility is None
     # The crop keeps the top-left window: equal to running the padded input by hand.
     padded = [torch.nn.functional.pad(x, (0, -w % 64, 0, -h % 64), mode="replicate") for x in (left, right)]
     with torch.no_grad():

@@ -14,11 +14,12 @@ MULTIPLE = 64
 
 @dataclass
 class Prediction:
-    """disparity: (B, 1, H, W) full-resolution pixels. mask_prob: ESNet-M's occlusion probability at full
-    resolution, (B, 1, H, W) in [0, 1] (sigmoid of the finest mask logits), else None."""
+    """disparity: (B, 1, H, W) full-resolution pixels. visibility: ESNet-M's learned soft mask at full resolution,
+    (B, 1, H, W) in [0, 1], the sigmoid of the finest mask logits: it gates the warped right features, so ~1 means
+    "visible in the right view" and occluded pixels are driven towards 0. None for the other models."""
 
     disparity: torch.Tensor
-    mask_prob: torch.Tensor | None = None
+    visibility: torch.Tensor | None = None
 
 
 @torch.no_grad()
@@ -41,4 +42,4 @@ def predict(model: StereoNet, left: torch.Tensor, right: torch.Tensor) -> Predic
         model.train(was_training)
     disparity = out.disparity[..., :h, :w]
     mask = None if out.mask_logits is None else torch.sigmoid(out.mask_logits[0][..., :h, :w])
-    return Prediction(disparity=disparity, mask_prob=mask)
+    return Prediction(disparity=disparity, visibility=mask)

@@ -1,0 +1,112 @@
+"""Deterministic, resumable batches: the data order and every augmentation are functions of (seed, round, epoch,
+position), never of a live RNG, so a stage resumed at iteration i sees exactly the batches an uninterrupted run
+sees, whatever the worker count. Under DDP each rank takes its share of every global batch.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset, Sampler, default_collate
+
+from esnet.data import DataError
+
+
+def derive_seed(*parts: int) -> int:
+    """A 63-bit seed from integers (numpy's SeedSequence mixes them well)."""
+    lo, hi = (int(x) for x in np.random.SeedSequence([int(p) for p in parts]).generate_state(2, np.uint32))
+    return (lo | hi << 32) >> 1
+
+
+class Augmented(Dataset):
+    """Raw dataset + transform, indexed by (sample index, augmentation seed).
+
+    on_bad_sample="skip" turns a DataError into a marker that the collate function drops (and counts).
+    """
+
+    def __init__(self, raw: Dataset, transform, on_bad_sample: str = "error") -> None:
+        self.raw, self.transform, self.on_bad_sample = raw, transform, on_bad_sample
+
+    def __len__(self) -> int:
+        return len(self.raw)
+
+    def __getitem__(self, key: tuple[int, int]) -> dict:
+        index, seed = key
+        try:
+            return self.transform(self.raw[index], np.random.default_rng(seed))
+        except DataError as exc:
+            if self.on_bad_sample == "skip":
+                return {"_bad": str(exc)}
+            raise
+
+
+def collate(items: list[dict]) -> dict:
+    good = [it for it in items if "_bad" not in it]
+    batch = default_collate(good) if good else {}
+    batch["_skipped"] = [it["_bad"] for it in items if "_bad" in it]
+    return batch
+
+
+@dataclass(frozen=True)
+class Plan:
+    """Batches of one round: `n` samples, `batch_size` per global batch, `total` iterations."""
+
+    seed: int
+    round: int
+    n: int
+    batch_size: int
+    total: int
+    rank: int = 0
+    world_size: int = 1
+
+    @property
+    def per_epoch(self) -> int:
+        return max(1, self.n // self.batch_size)  # drop_last: every global batch is full
+
+    def epoch_of(self, iteration: int) -> int:
+        return iteration // self.per_epoch
+
+    def batch(self, iteration: int, order: torch.Tensor) -> list[tuple[int, int]]:
+        b = iteration % self.per_epoch
+        epoch = self.epoch_of(iteration)
+        start = b * self.batch_size
+        keys = []
+        for j in range(start, min(start + self.batch_size, self.n))[self.rank :: self.world_size]:
+            keys.append((int(order[j % self.n]), derive_seed(self.seed, self.round, epoch, j)))
+        return keys
+
+    def order(self, epoch: int) -> torch.Tensor:
+        g = torch.Generator().manual_seed(derive_seed(self.seed, self.round, epoch, 2**31 - 1))
+        return torch.randperm(self.n, generator=g)
+
+
+class PlanSampler(Sampler):
+    """Yields the batch keys of iterations [start, plan.total)."""
+
+    def __init__(self, plan: Plan, start: int) -> None:
+        self.plan, self.start = plan, start
+
+    def __len__(self) -> int:
+        return self.plan.total - self.start
+
+    def __iter__(self) -> Iterator[list[tuple[int, int]]]:
+        epoch, order = None, None
+        for it in range(self.start, self.plan.total):
+            if self.plan.epoch_of(it) != epoch:
+                epoch = self.plan.epoch_of(it)
+                order = self.plan.order(epoch)
+            yield self.plan.batch(it, order)
+
+
+def loader(dataset: Augmented, plan: Plan, start: int, num_workers: int) -> DataLoader:
+    return DataLoader(
+        dataset,
+        batch_sampler=PlanSampler(plan, start),
+        num_workers=num_workers,
+        collate_fn=collate,
+        persistent_workers=False,
+        prefetch_factor=2 if num_workers else None,
+    )

@@ -1,0 +1,58 @@
+"""Scoring a model on a dataset: the metrics loop shared by validation during training and the `evaluate` kind."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from esnet.data import EvalTransform
+from esnet.metrics import DisparityMetrics, occlusion_mask_quality
+from esnet.models import predict
+
+
+@dataclass
+class PairResult:
+    """One evaluated pair: the raw sample (numpy), the prediction (H, W) and ESNet-M's visibility (H, W) or None."""
+
+    sample: dict
+    disparity: np.ndarray
+    visibility: np.ndarray | None
+
+
+def predictions(model: nn.Module, dataset, device: torch.device, max_pairs: int | None = None) -> Iterator[PairResult]:
+    """Predict every pair (the first `max_pairs`) at full size, one at a time."""
+    transform = EvalTransform()
+    n = len(dataset) if max_pairs is None else min(max_pairs, len(dataset))
+    for i in range(n):
+        raw = dataset[i]
+        t = transform(raw)
+        left, right = t["left"][None].to(device), t["right"][None].to(device)
+        pred = predict(model, left, right)
+        vis = None if pred.visibility is None else pred.visibility[0, 0].float().cpu().numpy()
+        yield PairResult(raw, pred.disparity[0, 0].float().cpu().numpy(), vis)
+
+
+def score(results, max_disp: float | None = None) -> dict[str, float]:
+    """DisparityMetrics over PairResults; with ESNet-M and a true occlusion mask, also the mask's quality."""
+    metrics = DisparityMetrics(max_disp=max_disp)
+    probs, truths = [], []
+    for r in results:
+        s = r.sample
+        if "disparity" in s:
+            metrics.update(r.disparity, s["disparity"], s["valid"], s.get("fg"))
+        if r.visibility is not None and "occlusion" in s:
+            probs.append(1.0 - r.visibility.ravel())  # occlusion probability
+            truths.append(s["occlusion"].ravel())
+    out = metrics.compute()
+    if probs:
+        out.update(occlusion_mask_quality(np.concatenate(probs), np.concatenate(truths)))
+    return out
+
+
+def validate(model: nn.Module, dataset, device: torch.device, max_pairs: int | None = None) -> dict[str, float]:
+    """Metrics of `model` on `dataset` (eval mode, no gradients; the train/eval mode is restored)."""
+    return score(predictions(model, dataset, device, max_pairs))

@@ -1,0 +1,208 @@
+"""The five stage kinds. Each is a config (stages.kinds_config) plus a `run(context)`."""
+
+from __future__ import annotations
+
+import re
+import time
+from contextlib import nullcontext
+from pathlib import Path
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from esnet.data import write_image
+from esnet.losses import UnsupervisedLossConfig, supervised_loss, unsupervised_loss
+from esnet.models import build_model, load_model
+from esnet.visualize import colorize_disparity, error_map, gray, panel
+
+from .base import StageContext, StageResult, register
+from .config import DataRef
+from .evaluation import PairResult, predictions, score
+from .kinds_config import (
+    BenchmarkConfig,
+    EvaluateConfig,
+    FinetuneConfig,
+    PretrainConfig,
+    TrainConfig,
+)
+from .runtime import set_up
+from .training import run_training
+
+
+def _refs(config) -> list[DataRef]:
+    return [r for r in (getattr(config, "data", None), getattr(config, "val", None)) if r is not None]
+
+
+@register
+class Train:
+    """Supervised multi-round training (multi-scale smooth L1, per-round weights)."""
+
+    name = "train"
+    Config = TrainConfig
+    trains = True
+
+    def data_refs(self, config) -> list[DataRef]:
+        return _refs(config)
+
+    def run(self, ctx: StageContext) -> StageResult:
+        cfg = ctx.config
+        max_disp = ctx.model.max_disp
+
+        def loss_fn(out, batch, rnd):
+            preds = [d if w > 0 else None for d, w in zip(out.disparities, rnd.weights, strict=True)]
+            res = supervised_loss(
+                preds, batch["disparity"], batch["valid"], weights=rnd.weights, max_disp=max_disp, return_terms=True
+            )
+            return res.total, res.terms
+
+        return run_training(ctx, cfg.resolved_rounds(), cfg.resolved_lr(), loss_fn)
+
+
+@register
+class Finetune(Train):
+    """`train` with the KITTI preset's defaults."""
+
+    name = "finetune"
+    Config = FinetuneConfig
+
+
+@register
+class Pretrain:
+    """Unsupervised photometric pre-training: SSIM + L1 reconstruction of the left view, edge-aware smoothness."""
+
+    name = "pretrain"
+    Config = PretrainConfig
+    trains = True
+
+    def data_refs(self, config) -> list[DataRef]:
+        return _refs(config)
+
+    def run(self, ctx: StageContext) -> StageResult:
+        cfg = ctx.config
+        loss_cfg = UnsupervisedLossConfig(**cfg.loss.model_dump())
+
+        def loss_fn(out, batch, rnd):
+            res = unsupervised_loss(out.disparities, batch["left_img"], batch["right_img"], loss_cfg)
+            return res.total, res.terms
+
+        return run_training(ctx, [cfg.as_round()], cfg.lr, loss_fn)
+
+
+def _model_for(ctx: StageContext, device: torch.device):
+    if ctx.upstream is not None:
+        return load_model(ctx.upstream, map_location=device)
+    return build_model(ctx.model.arch, ctx.model.width, ctx.model.max_disp).to(device)
+
+
+def _safe(sample_id: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", sample_id).strip("_")[:80]
+
+
+def _visualize(r: PairResult, folder: Path, index: int) -> Path:
+    s = r.sample
+    gt = s.get("disparity")
+    max_disp = float(gt[s["valid"]].max()) if gt is not None and s["valid"].any() else None
+    tiles = [s["left"], colorize_disparity(r.disparity, max_disp)]
+    labels = ["left", "prediction"]
+    if gt is not None:
+        tiles += [colorize_disparity(gt, max_disp, s["valid"]), error_map(r.disparity, gt, s["valid"])]
+        labels += ["ground truth", "error (KITTI devkit colours)"]
+    if r.visibility is not None:
+        tiles.append(gray(1.0 - r.visibility))
+        labels.append("learned occlusion (1 - mask)")
+        if "occlusion" in s:
+            tiles.append(gray(s["occlusion"]))
+            labels.append("true occlusion")
+    path = folder / f"{index:03d}_{_safe(s['id'])}.png"
+    write_image(path, panel(tiles, labels))
+    return path
+
+
+@register
+class Evaluate:
+    """KITTI-devkit metrics over a dataset split, a few visualisations, and ESNet-M's mask quality."""
+
+    name = "evaluate"
+    Config = EvaluateConfig
+    trains = False
+
+    def data_refs(self, config) -> list[DataRef]:
+        return _refs(config)
+
+    def run(self, ctx: StageContext) -> StageResult:
+        cfg = ctx.config
+        started = time.perf_counter()
+        device = set_up(cfg.runtime, ctx.seed)
+        model = _model_for(ctx, device)
+        folder = ctx.work_dir / "visualizations"
+        artifacts: list[Path] = []
+
+        def with_pictures(results):
+            for i, r in enumerate(results):
+                if i < cfg.visualize and ctx.rank == 0:
+                    artifacts.append(_visualize(r, folder, i))
+                yield r
+
+        metrics = score(with_pictures(predictions(model, ctx.dataset(cfg.data), device, cfg.max_pairs)))
+        ctx.log_metrics({f"eval/{k}": v for k, v in metrics.items()}, 0)
+        return StageResult(None, metrics, time.perf_counter() - started, artifacts)
+
+
+@register
+class Benchmark:
+    """Inference time (median after warm-up), FLOPs and peak memory of the stage's model at a given size."""
+
+    name = "benchmark"
+    Config = BenchmarkConfig
+    trains = False
+
+    def data_refs(self, config) -> list[DataRef]:
+        return []
+
+    def run(self, ctx: StageContext) -> StageResult:
+        cfg: BenchmarkConfig = ctx.config
+        started = time.perf_counter()
+        device = set_up(cfg.runtime, ctx.seed)
+        model = _model_for(ctx, device).eval()
+        left = torch.randn(*cfg.size, device=device)
+        right = torch.randn(*cfg.size, device=device)
+        amp = torch.autocast(device.type, dtype=torch.bfloat16) if cfg.dtype == "bf16" else nullcontext()
+
+        def forward():
+            with torch.no_grad(), amp:
+                return model(left, right)
+
+        with FlopCounterMode(display=False) as counter:
+            forward()
+        for _ in range(cfg.warmup):
+            forward()
+        times = []
+        if device.type == "cuda":
+            torch.cuda.reset_peak_memory_stats(device)
+        for _ in range(cfg.repeats):
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            t0 = time.perf_counter()
+            forward()
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            times.append((time.perf_counter() - t0) * 1e3)
+        times.sort()
+        metrics = {
+            "bench_ms": times[len(times) // 2],
+            "bench_gflops": counter.get_total_flops() / 1e9,
+            "bench_params": float(sum(p.numel() for p in model.parameters())),
+            "bench_peak_mib": _peak_mib(device),
+        }
+        ctx.log_metrics({f"bench/{k[6:]}": v for k, v in metrics.items()}, 0)
+        return StageResult(None, metrics, time.perf_counter() - started)
+
+
+def _peak_mib(device: torch.device) -> float:
+    if device.type == "cuda":
+        return torch.cuda.max_memory_allocated(device) / 2**20
+    with open("/proc/self/status") as f:  # peak RSS of the process (an upper bound on the forward pass)
+        for line in f:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    return float("nan")

@@ -1,0 +1,215 @@
+"""The training loop shared by `pretrain`, `train` and `finetune`: rounds, LR restarts, exact resume, DDP.
+
+Resume contract: a checkpoint after global step S holds the model, the optimiser, the position (round, iteration
+within the round, global step), the RNG states and the compute seconds so far. Batches are a pure function of the
+position (stages.batches), so a stage restarted from S replays S+1.. exactly as an uninterrupted run would.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from esnet.data import TrainTransform
+from esnet.models import build_model, read_checkpoint, save_model
+
+from .base import StageContext, StageResult, StageStopped
+from .batches import Augmented, Plan, loader
+from .config import Round
+from .evaluation import validate
+from .runtime import autocast, rng_state, set_rng_state, set_up
+
+# loss_fn(model output, batch on device, round) -> (scalar loss, {name: detached scalar})
+LossFn = Callable[[object, dict, Round], tuple[torch.Tensor, dict[str, torch.Tensor]]]
+
+
+@dataclass
+class Position:
+    round: int = 0
+    iteration: int = 0  # completed iterations of `round`
+    step: int = 0  # completed iterations of the stage (the metrics' global step)
+
+
+@dataclass
+class _Meter:
+    """Running sums between two log points."""
+
+    sums: dict[str, float] = field(default_factory=dict)
+    count: int = 0
+    since: float = field(default_factory=time.perf_counter)
+
+    def add(self, terms: dict[str, float]) -> None:
+        for k, v in terms.items():
+            self.sums[k] = self.sums.get(k, 0.0) + v
+        self.count += 1
+
+    def flush(self) -> dict[str, float]:
+        out = {k: v / self.count for k, v in self.sums.items()} if self.count else {}
+        if self.count:
+            out["it_per_s"] = self.count / max(time.perf_counter() - self.since, 1e-9)
+        self.sums, self.count, self.since = {}, 0, time.perf_counter()
+        return out
+
+
+def _kitti_rule(cfg, raw) -> bool:
+    return cfg.kitti_crop_rule if cfg.kitti_crop_rule is not None else getattr(raw, "name", "") == "kitti2015"
+
+
+def _load_upstream(model: nn.Module, ctx: StageContext) -> None:
+    ckpt = read_checkpoint(ctx.upstream)
+    if ckpt["arch"] != ctx.model.arch or ckpt["width"] != ctx.model.width:
+        raise ValueError(
+            f"upstream checkpoint {ctx.upstream} holds {ckpt['arch']} width {ckpt['width']}, but this stage trains "
+            f"{ctx.model.arch} width {ctx.model.width}: start both stages from the same model config"
+        )
+    model.load_state_dict(ckpt["state_dict"])
+
+
+def run_training(ctx: StageContext, rounds: list[Round], lr: float, loss_fn: LossFn) -> StageResult:
+    """Train ctx's model through `rounds` on `ctx.config.data`, validating on `ctx.config.val` after each round."""
+    cfg, rt = ctx.config, ctx.config.runtime
+    device = set_up(rt, ctx.seed)
+    model = build_model(ctx.model.arch, ctx.model.width, ctx.model.max_disp)
+    state = ctx.load_checkpoint()
+    if state is None and ctx.upstream is not None:
+        _load_upstream(model, ctx)
+    model.to(device)
+    if rt.channels_last:
+        model.to(memory_format=torch.channels_last)
+    net = model
+    if ctx.world_size > 1:
+        net = nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+    if rt.compile:
+        net = torch.compile(net)
+
+    raw = ctx.dataset(cfg.data)
+    if len(raw) < cfg.batch_size:
+        raise ValueError(f"{cfg.data} has {len(raw)} pairs, fewer than batch_size {cfg.batch_size}")
+    if cfg.batch_size % ctx.world_size:
+        raise ValueError(f"batch_size {cfg.batch_size} must be divisible by the {ctx.world_size} DDP processes")
+    data = Augmented(raw, TrainTransform(cfg.crop, cfg.jitter, _kitti_rule(cfg, raw)), cfg.on_bad_sample)
+    val = ctx.dataset(cfg.val) if cfg.val is not None else None
+
+    pos, seconds, skipped = Position(), 0.0, 0
+    optimiser = None
+    if state is not None:
+        model.load_state_dict(state["model"])
+        pos = Position(**state["position"])
+        seconds, skipped = state["seconds"], state.get("skipped", 0)
+        set_rng_state(state["rng"])
+    final_metrics: dict[str, float] = {}
+    lead = ctx.rank == 0
+
+    def checkpoint() -> None:
+        if lead:
+            ctx.save_checkpoint(
+                {
+                    "model": model.state_dict(),
+                    "optimizer": optimiser.state_dict(),
+                    "position": pos.__dict__.copy(),
+                    "seconds": seconds + (time.perf_counter() - started),
+                    "skipped": skipped,
+                    "rng": rng_state(),
+                },
+                pos.step,
+            )
+
+    started = time.perf_counter()
+    bar = tqdm(
+        total=sum(_round_length(r, data, cfg.batch_size) for r in rounds),
+        initial=pos.step,
+        disable=not (lead and rt.progress and sys.stderr.isatty()),
+        desc=ctx.name,
+        dynamic_ncols=True,
+    )
+    with bar:
+        for r in range(pos.round, len(rounds)):
+            rnd = rounds[r]
+            plan = Plan(ctx.seed, r, len(data), cfg.batch_size, _round_length(rnd, data, cfg.batch_size),
+                        ctx.rank, ctx.world_size)  # fmt: skip
+            # The LR and Adam's moments restart each round, as the authors run every round as a fresh training.
+            optimiser = torch.optim.Adam(net.parameters(), lr=lr, betas=(0.9, 0.999), amsgrad=True)
+            if state is not None and pos.round == r and pos.iteration > 0:
+                optimiser.load_state_dict(state["optimizer"])
+            state = None
+            meter = _Meter()
+            if pos.iteration < plan.total:
+                net.train()
+                for batch in loader(data, plan, pos.iteration, rt.num_workers):
+                    epoch = plan.epoch_of(pos.iteration)
+                    for group in optimiser.param_groups:
+                        group["lr"] = lr * rnd.lr_rule.factor_at(epoch)
+                    skipped += len(batch.pop("_skipped"))
+                    if "left" not in batch:  # every sample of the batch was bad and skipped
+                        terms = {}
+                    else:
+                        batch = _to_device(batch, device, rt.channels_last)
+                        with autocast(device, cfg.amp):
+                            out = net(batch["left"], batch["right"])
+                            loss, terms = loss_fn(out, batch, rnd)
+                        optimiser.zero_grad(set_to_none=True)
+                        loss.backward()
+                        optimiser.step()
+                        terms = {"loss": loss.detach(), **terms}
+                    pos.iteration += 1
+                    pos.step += 1
+                    bar.update(1)
+                    meter.add({k: float(v) for k, v in terms.items()})
+                    if lead and pos.step % rt.log_every == 0:
+                        logged = meter.flush()
+                        logged.update(lr=optimiser.param_groups[0]["lr"], round=r + 1, epoch=epoch + 1)
+                        if skipped:
+                            logged["skipped_samples"] = skipped
+                        ctx.log_metrics({f"train/{k}": v for k, v in logged.items()}, pos.step)
+                        bar.set_postfix(round=r + 1, epoch=epoch + 1, loss=f"{logged.get('loss', float('nan')):.3f}")
+                    end_of_epoch = pos.iteration % plan.per_epoch == 0 or pos.iteration == plan.total
+                    if pos.step % rt.checkpoint_every == 0 or end_of_epoch:
+                        checkpoint()
+                    if _stop_requested(ctx, device):
+                        checkpoint()
+                        raise StageStopped(f"stage {ctx.name} stopped at step {pos.step}; its checkpoint is saved")
+            if val is not None and lead:
+                final_metrics = validate(model, val, device, cfg.val_pairs)
+                ctx.log_metrics({f"val/{k}": v for k, v in final_metrics.items()}, pos.step)
+            pos.round, pos.iteration = r + 1, 0
+
+    seconds += time.perf_counter() - started
+    path = None
+    if lead:
+        path = save_model(model, ctx.work_dir / "final.pt", stage=ctx.name, seed=ctx.seed, steps=pos.step)
+    metrics = {f"val_{k}": v for k, v in final_metrics.items()}
+    metrics["steps"] = float(pos.step)
+    if skipped:
+        metrics["skipped_samples"] = float(skipped)
+    return StageResult(checkpoint=path, metrics=metrics, seconds=seconds)
+
+
+def _round_length(rnd: Round, data, batch_size: int) -> int:
+    return rnd.iterations if rnd.iterations is not None else rnd.epochs * max(1, len(data) // batch_size)
+
+
+def _to_device(batch: dict, device: torch.device, channels_last: bool) -> dict:
+    out = {}
+    for k, v in batch.items():
+        if isinstance(v, torch.Tensor):
+            v = v.to(device, non_blocking=True)
+            if channels_last and v.dim() == 4 and v.shape[1] == 3:
+                v = v.contiguous(memory_format=torch.channels_last)
+        out[k] = v
+    return out
+
+
+def _stop_requested(ctx: StageContext, device: torch.device) -> bool:
+    stop = ctx.should_stop()
+    if ctx.world_size > 1:
+        # Every rank must stop at the same step, or the others would hang in the next all-reduce.
+        flag = torch.tensor([1.0 if stop else 0.0], device=device)
+        torch.distributed.all_reduce(flag)
+        stop = bool(flag.item() > 0)
+    return stop
