@@ -100,8 +100,7 @@ class DisparityMetrics:
         g = _as_image(gt, "gt").astype(np.float64, copy=False)
         if p.shape != g.shape:
             raise ValueError(
-                f"pred shape {tuple(_to_numpy(pred).shape)} does not match "
-                f"gt shape {tuple(_to_numpy(gt).shape)}"
+                f"pred shape {tuple(_to_numpy(pred).shape)} does not match gt shape {tuple(_to_numpy(gt).shape)}"
             )
         finite_gt = np.isfinite(g)
         if valid is None:
@@ -214,9 +213,7 @@ def _average_ranks(x: np.ndarray) -> np.ndarray:
     return ranks
 
 
-def occlusion_mask_quality(
-    prob: Any, truth: Any, valid: Any = None, threshold: float = 0.5
-) -> dict[str, float]:
+def occlusion_mask_quality(prob: Any, truth: Any, valid: Any = None, threshold: float = 0.5) -> dict[str, float]:
     """Quality of a predicted occlusion mask against a ground-truth one.
 
     prob: predicted probability (any shape) that a pixel belongs to the class that ``truth`` marks True (e.g.

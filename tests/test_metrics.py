@@ -131,18 +131,14 @@ def test_max_disp_filters_gt():
 
 def test_merge_and_state_dict_equal_single_pass():
     rng = np.random.default_rng(1)
-    imgs = [
-        (rng.uniform(1, 60, (3, 4)), rng.uniform(1, 60, (3, 4)), rng.random((3, 4)) > 0.3) for _ in range(4)
-    ]
+    imgs = [(rng.uniform(1, 60, (3, 4)), rng.uniform(1, 60, (3, 4)), rng.random((3, 4)) > 0.3) for _ in range(4)]
     full, r0, r1 = DisparityMetrics(), DisparityMetrics(), DisparityMetrics()
     for i, (p, g, f) in enumerate(imgs):
         full.update(p, g, fg=f)
         (r0 if i % 2 else r1).update(p, g, fg=f)
     merged = DisparityMetrics().merge(r0).merge(r1)
     loaded = DisparityMetrics()
-    loaded.load_state_dict(
-        {k: r0.state_dict()[k] + r1.state_dict()[k] for k in r0.state_dict() if k != "max_disp"}
-    )
+    loaded.load_state_dict({k: r0.state_dict()[k] + r1.state_dict()[k] for k in r0.state_dict() if k != "max_disp"})
     for other in (merged, loaded):
         ro, rf = other.compute(), full.compute()
         assert ro.keys() == rf.keys()
