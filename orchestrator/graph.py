@@ -1,0 +1,158 @@
+"""The stage graph of a pipeline: edge checks, a stable topological order, and content-addressed stage keys.
+
+A stage key (DESIGN section 8) hashes everything that changes the stage's result and nothing else: the stage kind,
+its result-changing config (`key_fields()`, no runtime), the model config, the identity and split of every dataset
+it reads, the pipeline seed, the upstream stage's key and the package version. Names of stages, datasets and
+pipelines are left out, so two pipelines that spell the same computation differently share its keys.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Callable, Mapping
+
+from stages.kinds_config import TRAINS
+
+from .spec import DatasetSpec, PipelineSpec, SpecError, StageSpec, did_you_mean
+
+KEY_HEX = 16
+# Bump when esnet.data.synthetic changes what it generates for the same parameters: it enters every synthetic
+# identity, so stages trained on an older world are not reused.
+SYNTHETIC_GENERATOR_VERSION = "1"
+
+DatasetIdentity = Callable[[DatasetSpec, "str | None"], "str | None"]
+
+
+def _digest(payload: object) -> str:
+    text = json.dumps(payload, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False)
+    return hashlib.sha256(text.encode()).hexdigest()[:KEY_HEX]
+
+
+def _check_edges(stages: Mapping[str, StageSpec]) -> None:
+    """Every `from:` names an existing stage that produces weights, and the `from:` chains have no cycle."""
+    for stage in stages.values():
+        up = stage.upstream
+        if up is None:
+            continue
+        if up not in stages:
+            others = [n for n in stages if n != stage.name]
+            raise SpecError(
+                stage.from_at or stage.at,
+                f"stage '{stage.name}' starts from unknown stage '{up}'{did_you_mean(up, others)}",
+            )
+        if stages[up].kind not in TRAINS and up != stage.name:
+            trainers = [n for n, s in stages.items() if s.kind in TRAINS and n != stage.name]
+            fix = f"start from one of: {', '.join(trainers)}" if trainers else "remove `from:`"
+            raise SpecError(
+                stage.from_at or stage.at,
+                f"stage '{stage.name}' starts from '{up}', a {stages[up].kind} stage that produces no weights ({fix})",
+            )
+    done: set[str] = set()
+    for name in stages:  # each stage has at most one upstream: follow the chain, a repeat is a cycle
+        path: list[str] = []
+        node: str | None = name
+        while node is not None and node not in done:
+            if node in path:
+                cycle = path[path.index(node) :]
+                first = min(cycle, key=list(stages).index)  # report from the stage written first
+                turn = cycle.index(first)
+                cycle = cycle[turn:] + cycle[:turn]
+                raise SpecError(
+                    stages[first].from_at or stages[first].at,
+                    f"cycle: {' -> '.join([*cycle, first])} (read 'a -> b' as 'a starts from b'; "
+                    "remove one of these `from:`)",
+                )
+            path.append(node)
+            node = stages[node].upstream
+        done.update(path)
+
+
+def order_stages(stages: Mapping[str, StageSpec]) -> list[str]:
+    """Checked, stable topological order of `stages`: YAML order wherever the `from:` edges allow."""
+    _check_edges(stages)
+    order: list[str] = []
+    placed: set[str] = set()
+    pending = list(stages)
+    while pending:  # O(n^2) is nothing for pipeline sizes and keeps the order obvious
+        ready = next(n for n in pending if stages[n].upstream is None or stages[n].upstream in placed)
+        pending.remove(ready)
+        placed.add(ready)
+        order.append(ready)
+    return order
+
+
+def topological_order(spec: PipelineSpec) -> list[str]:
+    """Stage names in dependency order, stable with respect to YAML order; SpecError on a bad edge or cycle."""
+    return order_stages(spec.stages)
+
+
+def synthetic_identity(dataset: DatasetSpec) -> str:
+    """Identity of a synthetic world from its parameters alone, so `plan` can key stages before generating it."""
+    syn = dataset.synthetic
+    if syn is None:
+        raise ValueError(f"dataset '{dataset.name}' is not synthetic")
+    return _digest(
+        {
+            "generator": SYNTHETIC_GENERATOR_VERSION,
+            "kind": dataset.kind,
+            "pairs": syn.pairs,
+            "seed": syn.seed,
+            "size": list(syn.size) if syn.size is not None else None,
+            "test_pairs": syn.test_pairs,
+        }
+    )
+
+
+def plan_identity(dataset: DatasetSpec, split: str | None) -> str | None:
+    """Identity known without touching disk: synthetic worlds only (real data: None, the key is unknown)."""
+    return synthetic_identity(dataset) if dataset.synthetic is not None else None
+
+
+def stage_keys(spec: PipelineSpec, dataset_identity: DatasetIdentity, version: str) -> dict[str, str | None]:
+    """Stage name -> 16-hex key; None where a dataset identity is unknown, and for everything downstream.
+
+    `dataset_identity(dataset, split)` is called with the split the stage reads (its ref's split, or the kind's
+    default when the ref names none), so `sf` and `sf:train` key alike.
+    """
+    model = spec.model.model_dump(mode="json")
+    keys: dict[str, str | None] = {}
+    for name in topological_order(spec):
+        stage = spec.stages[name]
+        upstream = keys[stage.upstream] if stage.upstream is not None else None
+        if stage.upstream is not None and upstream is None:
+            keys[name] = None
+            continue
+        config = stage.config.key_fields()
+        known = True
+        for field_name in ("data", "val"):
+            ref = getattr(stage.config, field_name, None)
+            if ref is None:
+                continue
+            dataset = spec.datasets[ref.dataset]
+            split = dataset.split(ref.split)
+            identity = dataset_identity(dataset, split)
+            if identity is None:
+                known = False
+                break
+            # The dataset's content replaces its pipeline-local name.
+            config[field_name] = {
+                "kind": dataset.kind,
+                "options": dict(dataset.options),
+                "identity": identity,
+                "split": split,
+            }
+        if not known:
+            keys[name] = None
+            continue
+        keys[name] = _digest(
+            {
+                "kind": stage.kind,
+                "config": config,
+                "model": model,
+                "seed": spec.seed,
+                "upstream": upstream,
+                "version": version,
+            }
+        )
+    return keys
