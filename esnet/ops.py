@@ -1,0 +1,431 @@
+"""Differentiable matching and warping ops of the ES-Net family, in plain torch.
+
+Conventions used throughout: feature maps are ``(B, C, H, W)``; a disparity ``d`` at left pixel ``(x, y)`` means the
+matching right pixel is ``(x - d, y)``; disparities are in pixels of the tensor they are applied to.
+
+- ``correlation``: one-sided 1-D cost volume (DispNetC), ``d = 0 .. max_disp - 1``.
+- ``correlation_loop``: its plain per-displacement reference (tests and benchmarks compare against it).
+- ``local_correlation``: two-sided cost volume, ``d = -radius .. radius`` (ESNet's FMM).
+- ``warp``: bilinear backward warping by a disparity (FMM, photometric loss).
+- ``deform_conv2d`` / ``DeformConv2d`` / ``disparity_offsets``: deformable convolution (ESNet-M's Mask-FMM).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+from torch.autograd.function import once_differentiable
+
+__all__ = [
+    "correlation",
+    "correlation_loop",
+    "local_correlation",
+    "warp",
+    "deform_conv2d",
+    "DeformConv2d",
+    "disparity_offsets",
+]
+
+PADDING_MODES = ("border", "zeros")
+
+
+def _check_feature_pair(left: Tensor, right: Tensor, name: str) -> None:
+    if left.dim() != 4 or right.dim() != 4:
+        raise ValueError(
+            f"{name}: expected left and right of shape (B, C, H, W), got {tuple(left.shape)} and {tuple(right.shape)}"
+        )
+    if left.shape != right.shape:
+        raise ValueError(
+            f"{name}: left and right must have the same shape, got {tuple(left.shape)} and {tuple(right.shape)}"
+        )
+    if not left.is_floating_point() or left.dtype != right.dtype:
+        raise ValueError(f"{name}: expected two floating tensors of one dtype, got {left.dtype} and {right.dtype}")
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# One-sided correlation
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def correlation_loop(left: Tensor, right: Tensor, max_disp: int = 40) -> Tensor:
+    """Reference one-sided correlation, one tensor op per displacement (slow; used by tests and benchmarks).
+
+    Args:
+        left, right: ``(B, C, H, W)`` feature maps.
+        max_disp: number of displacements ``D``; ``d = 0 .. D - 1`` pixels.
+
+    Returns:
+        ``(B, D, H, W)``: ``out[:, d, y, x] = mean_c left[:, c, y, x] * right[:, c, y, x - d]``, 0 where ``x - d < 0``.
+    """
+    _check_feature_pair(left, right, "correlation_loop")
+    _check_count(max_disp, "max_disp", minimum=1)
+    B, _, H, W = left.shape
+    out = left.new_zeros(B, max_disp, H, W)
+    for d in range(min(max_disp, W)):
+        out[:, d, :, d:] = (left[..., d:] * right[..., : W - d]).mean(1)
+    return out
+
+
+def correlation(left: Tensor, right: Tensor, max_disp: int = 40) -> Tensor:
+    """One-sided 1-D cost volume of DispNetC / FADNet / ES-Net (vectorised, differentiable once).
+
+    Args:
+        left, right: ``(B, C, H, W)`` float feature maps of one shape and dtype.
+        max_disp: number of displacements ``D``; ``d = 0 .. D - 1`` pixels.
+
+    Returns:
+        ``(B, D, H, W)``: ``out[:, d, y, x] = mean_c left[:, c, y, x] * right[:, c, y, x - d]``, 0 where ``x - d < 0``.
+        Equal to ``correlation_loop`` up to float rounding, gradients included. Double backward is not supported.
+
+    Each image row is cut into blocks of ``Wb`` pixels; one batched matmul multiplies every left block ``(Wb, C)``
+    with the right window that it can match, ``(C, Wb + D - 1)``, and the ``D`` useful diagonals are read out of the
+    products as a strided view. That keeps the work near ``2 B D C H W`` FLOPs at matmul speed, with no
+    ``(B, C, D, H, W)`` intermediate.
+    """
+    _check_feature_pair(left, right, "correlation")
+    _check_count(max_disp, "max_disp", minimum=1)
+    W = left.shape[-1]
+    # Displacements of W or more never reach inside the image: their channels are all zero.
+    d_eff = min(max_disp, W)
+    out = _BandCorrelation.apply(left.contiguous(), right.contiguous(), d_eff, _block_width(W, d_eff))
+    if d_eff < max_disp:
+        out = F.pad(out, (0, 0, 0, 0, 0, max_disp - d_eff))
+    return out
+
+
+def _block_width(W: int, D: int) -> int:
+    """Row block width for ``_BandCorrelation``.
+
+    Work per row is about ``W * (Wb + D - 1)`` multiply-adds per channel: narrow blocks waste less on the halo of
+    ``D - 1`` columns, but matmuls narrower than ~24 columns run well below peak. Prefer a divisor of ``W`` (no
+    padding copy); a whole row when it is too short to be worth cutting.
+    """
+    if W <= 48:
+        return W
+    candidates = [wb for wb in range(16, 49) if W % wb == 0]
+    if candidates:
+        return min(candidates, key=lambda wb: abs(wb - 24))
+    return 24
+
+
+class _BandCorrelation(torch.autograd.Function):
+    """``correlation`` as banded matmuls with a hand-written backward (see ``correlation``).
+
+    Layout: per batch item the right map is stored flat per channel, ``(C, H * Wp)`` after ``P = D - 1`` leading
+    zeros, so the window of row block ``n`` (row ``h``, block ``k``) starts at flat index ``n * Wb`` for every
+    ``n``: one uniform stride, hence one strided ``bmm`` per batch item and no window copies. Windows at the start of a
+    row read the previous row's tail (or the zero lead); those products are exactly the ``x - d < 0`` entries, which
+    are masked to zero.
+    """
+
+    @staticmethod
+    def forward(ctx, left: Tensor, right: Tensor, D: int, Wb: int) -> Tensor:  # type: ignore[override]
+        B, C, H, W = left.shape
+        nb = -(-W // Wb)
+        Wp = nb * Wb
+        HWp = H * Wp
+        n = H * nb
+        P = D - 1
+        K = Wb + P
+        lp = F.pad(left, (0, Wp - W)) if Wp != W else left
+        rp = left.new_empty(B, C * HWp + P)
+        rp[:, :P] = 0
+        rp_img = rp[:, P:].view(B, C, H, Wp)
+        rp_img[..., :W] = right
+        if Wp != W:
+            rp_img[..., W:] = 0
+        prod = left.new_empty(B, n, Wb, K)
+        for b in range(B):
+            torch.bmm(_left_blocks(lp[b], n, Wb, HWp), _right_windows(rp[b], n, C, Wb, K, HWp), out=prod[b])
+        valid = _band_valid(nb, Wb, D, left.device)
+        out_rev = left.new_empty(B, D, H, nb, Wb)
+        # Diagonal j = i + D-1-d of each (Wb, K) product is displacement d: stride K+1 along i, +1 along D-1-d.
+        torch.where(valid, _band_view(prod, H, nb, Wb, K, D), prod.new_zeros(()), out=out_rev.permute(0, 2, 3, 4, 1))
+        out = out_rev.view(B, D, H, Wp)[..., :W].flip(1)
+        out.mul_(1.0 / C)
+        ctx.save_for_backward(lp, rp)
+        ctx.dims = (B, C, H, W, D, Wb)
+        return out
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad: Tensor):  # type: ignore[override]
+        lp, rp = ctx.saved_tensors
+        B, C, H, W, D, Wb = ctx.dims
+        nb = -(-W // Wb)
+        Wp = nb * Wb
+        HWp = H * Wp
+        n = H * nb
+        P = D - 1
+        K = Wb + P
+        g = grad.flip(1).mul_(1.0 / C)
+        if Wp != W:
+            g = F.pad(g, (0, Wp - W))
+        g = g.view(B, D, H, nb, Wb).permute(0, 2, 3, 4, 1)
+        valid = _band_valid(nb, Wb, D, grad.device)
+        gprod = grad.new_zeros(B, n, Wb, K)
+        _band_view(gprod, H, nb, Wb, K, D).copy_(torch.where(valid, g, g.new_zeros(())))
+        grad_left = grad_right = None
+        if ctx.needs_input_grad[0]:
+            glp = grad.new_empty(B, C, H, Wp)
+            for b in range(B):
+                # (n, C, Wb) = windows (n, C, K) @ gprod^T (n, K, Wb), written straight into (C, H, Wp) layout.
+                out_view = glp[b].as_strided((n, C, Wb), (Wb, HWp, 1))
+                torch.bmm(_right_windows(rp[b], n, C, Wb, K, HWp), gprod[b].transpose(1, 2), out=out_view)
+            grad_left = glp[..., :W]
+        if ctx.needs_input_grad[1]:
+            gwin = grad.new_empty(B, n, C, K)
+            for b in range(B):
+                torch.bmm(_left_blocks(lp[b], n, Wb, HWp).transpose(1, 2), gprod[b], out=gwin[b])
+            grad_right = _fold_windows(gwin, H, nb, Wb, D)[..., :W]
+        return grad_left, grad_right, None, None
+
+
+def _left_blocks(lp_b: Tensor, n: int, Wb: int, HWp: int) -> Tensor:
+    """``(n, Wb, C)`` view of one padded left map ``(C, H, Wp)``; row blocks are ``Wb`` apart in memory."""
+    C = lp_b.shape[0]
+    return lp_b.as_strided((n, Wb, C), (Wb, 1, HWp))
+
+
+def _right_windows(rp_b: Tensor, n: int, C: int, Wb: int, K: int, HWp: int) -> Tensor:
+    """``(n, C, K)`` overlapping windows of one flat right map (``C * HWp + D - 1`` elements, zero lead)."""
+    return rp_b.as_strided((n, C, K), (Wb, HWp, 1))
+
+
+def _band_view(prod: Tensor, H: int, nb: int, Wb: int, K: int, D: int) -> Tensor:
+    """``(B, H, nb, Wb, D)`` view of the products ``(B, n, Wb, K)`` at ``j = i + e``; ``e = D-1-d``."""
+    B = prod.shape[0]
+    return prod.as_strided((B, H, nb, Wb, D), (H * nb * Wb * K, nb * Wb * K, Wb * K, K + 1, 1))
+
+
+def _band_valid(nb: int, Wb: int, D: int, device: torch.device) -> Tensor:
+    """``(nb, Wb, D)`` bool: pixel ``x = k * Wb + i`` has a right partner at displacement ``d = D-1-e``."""
+    x = torch.arange(nb * Wb, device=device).view(nb, Wb, 1)
+    e = torch.arange(D, device=device)
+    return x >= (D - 1 - e)
+
+
+def _fold_windows(gwin: Tensor, H: int, nb: int, Wb: int, D: int) -> Tensor:
+    """Sum window gradients ``(B, n, C, Wb + D - 1)`` back onto the right map ``(B, C, H, Wp)``.
+
+    Windows overlap by ``D - 1`` columns. Front-padding each one to whole blocks makes chunk ``t`` of window ``n``
+    land on block ``n - q + t``, so the fold is ``q + 1`` shifted adds (``q = ceil((D - 1) / Wb)``, 1 to 3 here).
+    Chunks that land before block 0 belong to the zero lead or to the masked ``x - d < 0`` products: dropped.
+    """
+    B, n, C, K = gwin.shape
+    q = -(-(D - 1) // Wb)
+    chunks = F.pad(gwin, (q * Wb - (D - 1), 0)).view(B, n, C, q + 1, Wb)
+    acc = chunks[:, :, :, q].permute(0, 2, 1, 3).contiguous()  # (B, C, n, Wb): the window's own block
+    for t in range(q):
+        s = q - t
+        if s < n:
+            acc[:, :, : n - s] += chunks[:, s:, :, t].permute(0, 2, 1, 3)
+    return acc.view(B, C, H, nb * Wb)
+
+
+def _check_count(value: int, name: str, minimum: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}")
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Two-sided local correlation
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def local_correlation(left: Tensor, right: Tensor, radius: int = 2) -> Tensor:
+    """Two-sided 1-D correlation in a small window (ESNet's FMM, after warping the right features).
+
+    Args:
+        left, right: ``(B, C, H, W)`` float feature maps of one shape and dtype.
+        radius: ``R``; displacements ``d = -R .. R`` pixels.
+
+    Returns:
+        ``(B, 2R + 1, H, W)``; channel ``k`` is ``d = k - R``:
+        ``out[:, k, y, x] = mean_c left[:, c, y, x] * right[:, c, y, x - d]``, 0 where ``x - d`` is outside ``[0, W)``.
+    """
+    _check_feature_pair(left, right, "local_correlation")
+    _check_count(radius, "radius", minimum=0)
+    if radius == 0:
+        return (left * right).mean(1, keepdim=True)
+    # With left shifted right by R and right zero-extended by R, channel k is the one-sided displacement k:
+    # l'(x + R) . r'(x + R - k) = l(x) . r(x - (k - R)), and one-sided masking is exactly "x - d < 0".
+    W = left.shape[-1]
+    vol = correlation(F.pad(left, (radius, 0)), F.pad(right, (0, radius)), 2 * radius + 1)
+    return vol[..., radius : radius + W]
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Bilinear sampling and warping
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def _sample(x: Tensor, px: Tensor, py: Tensor, padding: str) -> Tensor:
+    """Bilinearly sample ``x`` ``(B, C, H, W)`` at absolute pixel coordinates ``px``, ``py`` ``(B, Hg, Wg)``.
+
+    Pixel centres are integers (``align_corners=True``). Returns ``(B, C, Hg, Wg)``; ``padding`` is grid_sample's
+    ``border`` (clamp to the edge) or ``zeros`` (bilinear weights onto out-of-image pixels count as 0).
+    """
+    H, W = x.shape[-2:]
+    # A side of 1 pixel has no normalised span under align_corners=True (division by W - 1 = 0). One pixel of the
+    # padding's own kind on both sides gives the exact same bilinear values, with a span of 2.
+    if W == 1 or H == 1:
+        ph, pw = int(H == 1), int(W == 1)
+        x = F.pad(x, (pw, pw, ph, ph), mode="replicate" if padding == "border" else "constant")
+        px, py = px + pw, py + ph
+        H, W = H + 2 * ph, W + 2 * pw
+    grid = torch.stack((px * (2.0 / (W - 1)) - 1.0, py * (2.0 / (H - 1)) - 1.0), dim=-1)
+    return F.grid_sample(x, grid.to(x.dtype), mode="bilinear", padding_mode=padding, align_corners=True)
+
+
+def _pixel_grid(B: int, H: int, W: int, like: Tensor) -> tuple[Tensor, Tensor]:
+    ys = torch.arange(H, device=like.device, dtype=like.dtype).view(1, H, 1).expand(B, H, W)
+    xs = torch.arange(W, device=like.device, dtype=like.dtype).view(1, 1, W).expand(B, H, W)
+    return xs, ys
+
+
+def warp(x: Tensor, disparity: Tensor, padding: str = "border") -> Tensor:
+    """Backward-warp ``x`` by a disparity: ``out[:, :, y, x] = x[:, :, y, x - d(y, x)]``, bilinearly.
+
+    Args:
+        x: ``(B, C, H, W)``, usually the right image or right features.
+        disparity: ``(B, 1, H, W)``, in pixels of ``x`` (>= 0 for a left disparity; any sign is accepted).
+        padding: ``"border"`` clamps samples to the edge; ``"zeros"`` treats pixels outside the image as 0.
+
+    Returns:
+        ``(B, C, H, W)``: the right image warped by the left disparity reconstructs the left image.
+    """
+    if padding not in PADDING_MODES:
+        raise ValueError(f"warp: padding must be one of {PADDING_MODES}, got {padding!r}")
+    if x.dim() != 4:
+        raise ValueError(f"warp: expected x of shape (B, C, H, W), got {tuple(x.shape)}")
+    B, _, H, W = x.shape
+    if disparity.dim() != 4 or tuple(disparity.shape) != (B, 1, H, W):
+        raise ValueError(
+            f"warp: expected disparity of shape {(B, 1, H, W)} for x {tuple(x.shape)}, got {tuple(disparity.shape)}"
+        )
+    xs, ys = _pixel_grid(B, H, W, disparity)
+    return _sample(x, xs - disparity[:, 0], ys, padding)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Deformable convolution
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def deform_conv2d(
+    x: Tensor, offset: Tensor, weight: Tensor, bias: Tensor | None = None, padding: int = 1, dilation: int = 1
+) -> Tensor:
+    """Deformable 2-D convolution (v1, stride 1, bilinear sampling, zeros outside the image), in plain torch.
+
+    Args:
+        x: ``(B, Cin, H, W)``.
+        offset: ``(B, 2 K K, Ho, Wo)`` in pixels, torchvision layout: for tap ``k = ky * K + kx`` channel ``2k`` is
+            ``dy`` and channel ``2k + 1`` is ``dx``. ``Ho = H + 2 padding - dilation (K - 1)``, likewise ``Wo``.
+        weight: ``(Cout, Cin, K, K)``.
+        bias: optional ``(Cout,)``.
+        padding, dilation: as in ``Conv2d``.
+
+    Returns:
+        ``(B, Cout, Ho, Wo)``: ``out[:, o, y, x] = sum_{c, k} weight[o, c, ky, kx] * x[:, c, py, px]`` with
+        ``py = y - padding + ky dilation + dy_k(y, x)`` and ``px = x - padding + kx dilation + dx_k(y, x)``.
+    """
+    if x.dim() != 4 or weight.dim() != 4 or offset.dim() != 4:
+        raise ValueError(
+            "deform_conv2d: expected x (B, Cin, H, W), offset (B, 2*K*K, Ho, Wo), weight (Cout, Cin, K, K); got "
+            f"{tuple(x.shape)}, {tuple(offset.shape)}, {tuple(weight.shape)}"
+        )
+    B, Cin, H, W = x.shape
+    Cout, Cw, K, K2 = weight.shape
+    if K != K2 or Cw != Cin:
+        raise ValueError(f"deform_conv2d: weight must be (Cout, {Cin}, K, K), got {tuple(weight.shape)}")
+    Ho = H + 2 * padding - dilation * (K - 1)
+    Wo = W + 2 * padding - dilation * (K - 1)
+    if Ho < 1 or Wo < 1:
+        raise ValueError(
+            f"deform_conv2d: empty output for input {H}x{W}, K={K}, padding={padding}, dilation={dilation}"
+        )
+    if tuple(offset.shape) != (B, 2 * K * K, Ho, Wo):
+        raise ValueError(f"deform_conv2d: expected offset of shape {(B, 2 * K * K, Ho, Wo)}, got {tuple(offset.shape)}")
+    if bias is not None and tuple(bias.shape) != (Cout,):
+        raise ValueError(f"deform_conv2d: expected bias of shape ({Cout},), got {tuple(bias.shape)}")
+
+    KK = K * K
+    off = offset.view(B, KK, 2, Ho, Wo)
+    taps = torch.arange(K, device=x.device, dtype=offset.dtype) * dilation - padding
+    ys = torch.arange(Ho, device=x.device, dtype=offset.dtype)
+    xs = torch.arange(Wo, device=x.device, dtype=offset.dtype)
+    # (KK, Ho, Wo) base sampling positions of the regular grid, tap-major like the offsets.
+    base_y = (ys.view(1, 1, Ho, 1) + taps.view(K, 1, 1, 1)).expand(K, K, Ho, Wo).reshape(KK, Ho, Wo)
+    base_x = (xs.view(1, 1, 1, Wo) + taps.view(1, K, 1, 1)).expand(K, K, Ho, Wo).reshape(KK, Ho, Wo)
+    py = (base_y + off[:, :, 0]).reshape(B, KK * Ho, Wo)
+    px = (base_x + off[:, :, 1]).reshape(B, KK * Ho, Wo)
+    # All taps in one grid_sample call: the taps are stacked along the sampled height.
+    cols = _sample(x, px, py, "zeros").view(B, Cin * KK, Ho * Wo)
+    out = torch.matmul(weight.reshape(Cout, Cin * KK), cols).view(B, Cout, Ho, Wo)
+    if bias is not None:
+        out = out + bias.view(1, Cout, 1, 1)
+    return out
+
+
+class DeformConv2d(nn.Module):
+    """Deformable 2-D convolution layer (stride 1) over ``deform_conv2d``; ``forward(x, offset)``.
+
+    Args:
+        in_channels, out_channels: ``Cin``, ``Cout``.
+        kernel_size: ``K`` (square).
+        padding, dilation: as in ``Conv2d``.
+        bias: add a learned ``(Cout,)`` bias (default off: ESNet-M's deformable warp has none).
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        kernel_size: int = 3,
+        padding: int = 1,
+        dilation: int = 1,
+        bias: bool = False,
+    ) -> None:
+        super().__init__()
+        self.in_channels, self.out_channels = in_channels, out_channels
+        self.kernel_size, self.padding, self.dilation = kernel_size, padding, dilation
+        self.weight = nn.Parameter(torch.empty(out_channels, in_channels, kernel_size, kernel_size))
+        self.bias = nn.Parameter(torch.empty(out_channels)) if bias else None
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        # nn.Conv2d's default; the models re-initialise their convolutions themselves.
+        nn.init.kaiming_uniform_(self.weight, a=math.sqrt(5))
+        if self.bias is not None:
+            bound = 1.0 / math.sqrt(self.in_channels * self.kernel_size**2)
+            nn.init.uniform_(self.bias, -bound, bound)
+
+    def forward(self, x: Tensor, offset: Tensor) -> Tensor:
+        return deform_conv2d(x, offset, self.weight, self.bias, self.padding, self.dilation)
+
+    def extra_repr(self) -> str:
+        return (
+            f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, padding={self.padding}, "
+            f"dilation={self.dilation}, bias={self.bias is not None}"
+        )
+
+
+def disparity_offsets(disparity: Tensor, kernel_size: int = 3) -> Tensor:
+    """Deformable-conv offsets that move every tap by ``(dy, dx) = (0, -d)``: sampling at ``x - d`` like ``warp``.
+
+    Args:
+        disparity: ``(B, 1, H, W)`` in pixels.
+        kernel_size: ``K``.
+
+    Returns:
+        ``(B, 2 K K, H, W)`` in the torchvision layout (``dy, dx`` per tap).
+    """
+    if disparity.dim() != 4 or disparity.shape[1] != 1:
+        raise ValueError(f"disparity_offsets: expected disparity (B, 1, H, W), got {tuple(disparity.shape)}")
+    _check_count(kernel_size, "kernel_size", minimum=1)
+    pair = torch.cat((torch.zeros_like(disparity), -disparity), dim=1)
+    return pair.repeat(1, kernel_size * kernel_size, 1, 1)
