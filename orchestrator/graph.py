@@ -44,9 +44,11 @@ def _check_edges(stages: Mapping[str, StageSpec]) -> None:
         if stages[up].kind not in TRAINS and up != stage.name:
             trainers = [n for n, s in stages.items() if s.kind in TRAINS and n != stage.name]
             fix = f"start from one of: {', '.join(trainers)}" if trainers else "remove `from:`"
+            article = "an" if stages[up].kind[0] in "aeiou" else "a"
             raise SpecError(
                 stage.from_at or stage.at,
-                f"stage '{stage.name}' starts from '{up}', a {stages[up].kind} stage that produces no weights ({fix})",
+                f"stage '{stage.name}' starts from '{up}', {article} {stages[up].kind} stage that produces no weights "
+                f"({fix})",
             )
     done: set[str] = set()
     for name in stages:  # each stage has at most one upstream: follow the chain, a repeat is a cycle

@@ -172,6 +172,13 @@ class _Loader(yaml.SafeLoader):
         return node
 
 
+# YAML 1.1 reads `off`/`no`/`yes` as booleans, which would break `amp: off` and names like `no`: booleans are
+# YAML 1.2's true/false only (pydantic still reads "yes"/"off" for bool fields).
+_Loader.yaml_implicit_resolvers = {
+    first: [(tag, rx) for tag, rx in resolvers if tag != _T + "bool"]
+    for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()
+}
+_Loader.add_implicit_resolver(_T + "bool", re.compile(r"^(?:true|True|TRUE|false|False|FALSE)$"), list("tTfF"))
 # YAML 1.1 reads `1e-4` as a string; pipelines write learning rates that way, so accept exponent floats.
 _Loader.add_implicit_resolver(
     _T + "float", re.compile(r"^[-+]?[0-9][0-9_]*(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"), list("-+0123456789")
@@ -282,8 +289,9 @@ class _Builder:
 
 def _parse(text: str, file: str) -> _Node | None:
     """One YAML document -> marked tree (None for an empty document)."""
-    loader = _Loader(text, file)
+    loader = None
     try:
+        loader = _Loader(text, file)  # its reader rejects control characters right away
         node = loader.get_single_node()
         return None if node is None else _Builder(loader, file).build(node)
     except yaml.MarkedYAMLError as exc:
@@ -297,13 +305,16 @@ def _parse(text: str, file: str) -> _Node | None:
     except RecursionError:
         raise SpecError(Location(file, 1, 1), "values nested too deeply: flatten the structure") from None
     finally:
-        loader.dispose()
+        if loader is not None:
+            loader.dispose()
 
 
 def _yaml_error(exc: yaml.MarkedYAMLError, file: str) -> SpecError:
     mark = exc.problem_mark or exc.context_mark
     problem = exc.problem or "invalid YAML"
     context = f"{exc.context}: " if exc.context else ""
+    if exc.context and exc.context_mark and exc.problem_mark and exc.context_mark.line != exc.problem_mark.line:
+        context = f"{exc.context} (started at line {exc.context_mark.line + 1}): "
     if "'\\t'" in problem:
         fix = "indent with spaces: YAML does not allow tabs here"
     elif "single document" in (exc.context or ""):
@@ -314,14 +325,19 @@ def _yaml_error(exc: yaml.MarkedYAMLError, file: str) -> SpecError:
     return SpecError(loc, f"invalid YAML: {context}{problem} ({fix})")
 
 
-def _read(path: Path, shown: str, at: Location | None) -> str:
-    where = at or Location(shown, 1, 1)
+def _read(path: Path, shown: str, at: Location | None, written: str | None) -> str:
+    """The file's text; `at`/`written`: the `extends:` that names it, and how it was written there."""
     try:
         with open(path, "rb") as f:
             data = f.read(MAX_FILE_BYTES + 1)
     except OSError as exc:
-        fix = "fix the `extends:` path; it is relative to this file" if at else "check the path"
-        raise SpecError(where, f"cannot read pipeline file '{shown}': {exc.strerror or exc} ({fix})") from None
+        why = exc.strerror or str(exc)
+        if at is None:
+            raise SpecError(
+                Location(shown, 1, 1), f"cannot read pipeline file '{shown}': {why} (check the path)"
+            ) from None
+        fix = "fix the `extends:` path; it is relative to this file"
+        raise SpecError(at, f"cannot read base file '{written}' ({shown}): {why} ({fix})") from None
     if len(data) > MAX_FILE_BYTES:
         raise SpecError(Location(shown, 1, 1), f"file is larger than {MAX_FILE_BYTES} bytes: not a pipeline file?")
     nul = data.find(b"\0")
@@ -364,14 +380,16 @@ def _merge(base: _Node, child: _Node, path: tuple = ()) -> _Node:
     return merged
 
 
-def _load_tree(path: Path, shown: str, env: Mapping[str, str], chain: tuple[str, ...], at: Location | None) -> _Node:
+def _load_tree(
+    path: Path, shown: str, env: Mapping[str, str], chain: tuple[str, ...], at: Location | None, written: str | None
+) -> _Node:
     real = os.path.realpath(path)
     if real in chain:
         names = [os.path.basename(p) for p in (*chain, real)]
         raise SpecError(at, f"extends cycle: {' -> '.join(names)} (remove one of these `extends:`)")
     if len(chain) > MAX_EXTENDS:
         raise SpecError(at, f"`extends` chain longer than {MAX_EXTENDS} files: flatten it")
-    root = _parse(_read(path, shown, at), shown)
+    root = _parse(_read(path, shown, at, written), shown)
     if root is None:
         raise SpecError(
             Location(shown, 1, 1),
@@ -391,7 +409,7 @@ def _load_tree(path: Path, shown: str, env: Mapping[str, str], chain: tuple[str,
         raise SpecError(ext.at, "`extends` must name one base file (a path relative to this file)")
     base_shown = os.path.join(os.path.dirname(shown), ext.value)
     base_path = Path(path).parent / ext.value
-    base = _load_tree(base_path, base_shown, env, (*chain, real), ext.at)
+    base = _load_tree(base_path, base_shown, env, (*chain, real), ext.at, ext.value)
     return _merge(base, root)
 
 
@@ -555,24 +573,29 @@ def _stage_kind(tree: _Node, stage: str) -> str | None:
 
 
 def _keys_at(tree: _Node, path: tuple) -> list[str] | None:
-    """Keys the schema allows in the mapping at `path` (None: any names, or unknown)."""
+    """Keys the schema allows in the mapping at `path`: [] for a value without sub-keys (a number, a list),
+    None for free names (stages, datasets) or where it cannot tell (a stage of an unknown kind)."""
     if not path:
         return list(TOP_KEYS)
     head, rest = path[0], path[1:]
+    if head in ("datasets", "stages") and not rest:
+        return None
     if head in ("model", "runtime"):
         model = _model_at(ModelConfig if head == "model" else Runtime, rest)
-    elif head == "datasets" and rest:
+    elif head == "datasets":
         model = _model_at(_DatasetModel, rest[1:])
-    elif head == "stages" and rest:
+    elif head == "stages":
         cls = KIND_CONFIGS.get(_stage_kind(tree, rest[0]))
         if cls is None:
             return list(STAGE_KEYS) if len(rest) == 1 else None
         if len(rest) == 1:
             return [*STAGE_KEYS, *_model_keys(cls)]
+        if rest[1] in STAGE_KEYS:
+            return []
         model = _model_at(cls, rest[1:])
     else:
-        return None
-    return _model_keys(model) if model is not None else None
+        return []
+    return _model_keys(model) if model is not None else []
 
 
 def _describe(path: tuple) -> str:
@@ -634,31 +657,31 @@ def _apply_override(tree: _Node, text: str, file: str) -> _Node:
     parts = tuple(p.strip() for p in path_text.split("."))
     if not eq or not all(parts):
         raise SpecError(Location(file, 1, 1, note), "expected KEY.PATH=VALUE, e.g. --set stages.train.batch_size=8")
-    node = tree
-    anchor = tree.at
+    if parts[0] == "extends":
+        raise SpecError(Location(file, 1, 1, note), "`extends` cannot be set from the command line (edit the file)")
+    node: _Node | None = tree
+    anchor = Location(file, 1, 1)
     for i, part in enumerate(parts):
         prefix = parts[:i]
         allowed = _keys_at(tree, prefix)
-        exists = isinstance(node.value, dict) and part in node.value
-        last = i == len(parts) - 1
+        exists = node is not None and isinstance(node.value, dict) and part in node.value
         if prefix in (("stages",), ("datasets",)):
             what = "stage" if prefix == ("stages",) else "dataset"
-            if not exists and not last:
+            if not exists and i < len(parts) - 1:  # a new entry must be set whole
+                names = list(node.value) if node is not None and isinstance(node.value, dict) else []
                 raise SpecError(
-                    dataclasses.replace(anchor, note=note),
-                    f"there is no {what} '{part}'{did_you_mean(part, node.value if isinstance(node.value, dict) else [])}",
+                    dataclasses.replace(anchor, note=note), f"there is no {what} '{part}'{did_you_mean(part, names)}"
                 )
-        elif allowed is not None and part not in allowed:
-            raise SpecError(dataclasses.replace(anchor, note=note), _unknown_key(tree, parts[: i + 1]))
-        elif allowed is None and prefix and not (isinstance(node.value, dict) and exists):
+        elif allowed == []:
             raise SpecError(
                 dataclasses.replace(anchor, note=note),
                 f"{_describe(prefix)} has no sub-keys: set the whole value (--set {'.'.join(prefix)}=...)",
             )
-        if not exists:
-            break
-        node = node.value[part]
-        anchor = node.place
+        elif allowed is not None and part not in allowed:
+            raise SpecError(dataclasses.replace(anchor, note=note), _unknown_key(tree, parts[: i + 1]))
+        node = node.value[part] if exists else None
+        if node is not None:
+            anchor = node.place
     where = dataclasses.replace(anchor, note=note)
     try:
         value = _parse(value_text, "--set")
@@ -762,7 +785,7 @@ def load_pipeline(
     """Read, merge, override, interpolate and validate a pipeline file; raises SpecError (one line) on any problem."""
     shown = os.fspath(path)
     env = os.environ if env is None else env
-    tree = _load_tree(Path(shown), shown, env, (), None)
+    tree = _load_tree(Path(shown), shown, env, (), None, None)
     for text in overrides:
         tree = _apply_override(tree, text, shown)
     _interpolate_tree(tree, env)
@@ -922,7 +945,8 @@ def _check_ref(
         hint = f"did you mean '{ds.name}:{close[0]}'? " if close else ""
         raise SpecError(
             at,
-            f"{where}: '{split}' is not a split of {ds.kind} dataset '{ds.name}' ({hint}splits: {', '.join(ds.splits)})",
+            f"{where}: '{split}' is not a split of {ds.kind} dataset '{ds.name}' "
+            f"({hint}splits: {', '.join(ds.splits)})",
         )
     needs = field_name == "val" or kind in NEEDS_GROUND_TRUTH
     if needs and (ds.kind, split) in NO_GROUND_TRUTH:

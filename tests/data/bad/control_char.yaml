@@ -1,0 +1,4 @@
+name: bad_control
+experiment: ab
+stages:
+  b: {kind: benchmark}

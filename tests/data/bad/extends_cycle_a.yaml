@@ -1,0 +1,2 @@
+name: bad_extends_cycle_a
+extends: extends_cycle_b.yaml

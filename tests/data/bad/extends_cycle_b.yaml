@@ -1,0 +1,4 @@
+name: bad_extends_cycle_b
+extends: extends_cycle_a.yaml
+stages:
+  b: {kind: benchmark}

@@ -1,0 +1,4 @@
+name: bad_extends_missing
+extends: no_such_base.yaml
+stages:
+  b: {kind: benchmark}

@@ -1,0 +1,4 @@
+extends: extends_self.yaml
+name: bad_extends_self
+stages:
+  b: {kind: benchmark}

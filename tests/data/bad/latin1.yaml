@@ -1,0 +1,4 @@
+name: bad_latin1
+experiment: café
+stages:
+  b: {kind: benchmark}

@@ -1,0 +1,7 @@
+name: bad_middlebury_synthetic
+datasets:
+  mb:
+    kind: middlebury2014
+    synthetic: {pairs: 8}
+stages:
+  ev: {kind: evaluate, data: mb}

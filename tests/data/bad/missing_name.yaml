@@ -1,0 +1,3 @@
+# no name
+stages:
+  b: {kind: benchmark}

@@ -1,0 +1,7 @@
+name: bad_multi_document
+datasets:
+  k: {kind: kitti2015, synthetic: {pairs: 8}}
+stages:
+  t: {kind: train, data: k:train, preset: kitti}
+---
+name: second

@@ -1,0 +1,3 @@
+name: bad_no_stages
+datasets:
+  k: {kind: kitti2015, synthetic: {pairs: 8}}

@@ -1,0 +1,3 @@
+# a list is not a pipeline
+- name: bad_non_mapping
+- stages: {}

@@ -1,0 +1,3 @@
+name: bad_stage_not_mapping
+stages:
+  b: benchmark

@@ -1,0 +1,5 @@
+name: bad_unclosed_bracket
+datasets:
+  k: {kind: kitti2015, synthetic: {pairs: 8}
+stages:
+  t: {kind: train, data: k:train, preset: kitti}

@@ -1,0 +1,5 @@
+name: bad_zero_epochs
+datasets:
+  k: {kind: kitti2015, synthetic: {pairs: 8}}
+stages:
+  pre: {kind: pretrain, data: k:train, epochs: 0}
