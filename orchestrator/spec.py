@@ -48,6 +48,8 @@ NO_GROUND_TRUTH = {("kitti2015", "test")}
 SCHEDULE_TAGS = {"sceneflow": "SF", "drivingstereo": "DS", "kitti2015": "K", "middlebury2014": "MB"}
 TOP_KEYS = ("name", "experiment", "seed", "schedule", "model", "runtime", "datasets", "stages", "extends")
 STAGE_KEYS = ("kind", "from")
+# Top-level keys starting with `x-` are ignored (as in compose files), so `x-defaults: &d {...}` can hold anchors.
+EXTENSION_PREFIX = "x-"
 
 
 # ----------------------------------------------------------------------------------------------- errors, places
@@ -283,7 +285,8 @@ class _Builder:
         try:
             value = self.loader.yaml_constructors[tag](self.loader, node)
         except (ValueError, yaml.YAMLError) as exc:
-            raise SpecError(at, f"invalid {_tag_name(tag)} value {_short(node.value)}: {exc}") from None
+            why = str(exc).split(";")[0]
+            raise SpecError(at, f"invalid {_tag_name(tag)} value {_short(node.value)}: {why}") from None
         return _Node(value, at, key_at)
 
 
@@ -788,6 +791,8 @@ def load_pipeline(
     tree = _load_tree(Path(shown), shown, env, (), None, None)
     for text in overrides:
         tree = _apply_override(tree, text, shown)
+    for key in [k for k in tree.value if k.startswith(EXTENSION_PREFIX)]:
+        del tree.value[key]  # anchor holders: their aliases are already expanded where used
     _interpolate_tree(tree, env)
     return _validate(tree, Path(shown), shown)
 

@@ -115,13 +115,18 @@ def test_yaml_details(tmp_path):
     path = tmp_path / "y.yaml"
     path.write_text(
         "name: y\n"
+        "x-defaults: &d {preset: kitti, crop: [64, 128]}\n"
+        "x-unused: '${UNSET_BUT_UNUSED}'\n"
         "datasets:\n  k: {kind: kitti2015, synthetic: {pairs: 4}}\n"
         "stages:\n"
         "  on: &t {kind: train, data: k:train, preset: kitti, lr: 1e-4, amp: off, crop: [64, 128]}\n"
         "  no: {<<: *t, from: on, batch_size: 3}\n"
+        "  ft: {<<: *d, kind: finetune, from: no, data: k:train}\n"
     )
     spec = load_pipeline(path, env={})
-    assert list(spec.stages) == ["on", "no"]  # keys stay strings, not YAML 1.1 booleans
+    assert "x-defaults" not in spec.resolved and "x-unused" not in spec.resolved
+    assert spec.stages["ft"].config.crop == (64, 128) and spec.stages["ft"].config.preset == "kitti"
+    assert list(spec.stages) == ["on", "no", "ft"]  # keys stay strings, not YAML 1.1 booleans
     no = spec.stages["no"].config
     assert no.lr == 1e-4 and no.amp == "off" and no.crop == (64, 128) and no.batch_size == 3
     assert spec.stages["no"].upstream == "on"
