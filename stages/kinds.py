@@ -55,7 +55,7 @@ class Train:
             )
             return res.total, res.terms
 
-        return run_training(ctx, cfg.resolved_rounds(), cfg.resolved_lr(), loss_fn)
+        return run_training(ctx, cfg.resolved_rounds(), cfg.resolved_lr(), loss_fn, needs_ground_truth=True)
 
 
 @register
@@ -85,7 +85,7 @@ class Pretrain:
             res = unsupervised_loss(out.disparities, batch["left_img"], batch["right_img"], loss_cfg)
             return res.total, res.terms
 
-        return run_training(ctx, [cfg.as_round()], cfg.lr, loss_fn)
+        return run_training(ctx, [cfg.as_round()], cfg.lr, loss_fn, needs_ground_truth=False)
 
 
 def _model_for(ctx: StageContext, device: torch.device):

@@ -71,9 +71,18 @@ def _load_upstream(model: nn.Module, ctx: StageContext) -> None:
     model.load_state_dict(ckpt["state_dict"])
 
 
-def run_training(ctx: StageContext, rounds: list[Round], lr: float, loss_fn: LossFn) -> StageResult:
+def run_training(
+    ctx: StageContext, rounds: list[Round], lr: float, loss_fn: LossFn, needs_ground_truth: bool
+) -> StageResult:
     """Train ctx's model through `rounds` on `ctx.config.data`, validating on `ctx.config.val` after each round."""
     cfg, rt = ctx.config, ctx.config.runtime
+    raw = ctx.dataset(cfg.data)
+    if needs_ground_truth and not raw.has_ground_truth:
+        raise ValueError(f"data: {cfg.data} has no ground truth; a {ctx.name} stage of this kind needs it")
+    if len(raw) < cfg.batch_size:
+        raise ValueError(f"data: {cfg.data} has {len(raw)} pairs, fewer than batch_size {cfg.batch_size}")
+    if cfg.batch_size % ctx.world_size:
+        raise ValueError(f"batch_size {cfg.batch_size} must be divisible by the {ctx.world_size} DDP processes")
     device = set_up(rt, ctx.seed)
     model = build_model(ctx.model.arch, ctx.model.width, ctx.model.max_disp)
     state = ctx.load_checkpoint()
@@ -88,11 +97,6 @@ def run_training(ctx: StageContext, rounds: list[Round], lr: float, loss_fn: Los
     if rt.compile:
         net = torch.compile(net)
 
-    raw = ctx.dataset(cfg.data)
-    if len(raw) < cfg.batch_size:
-        raise ValueError(f"{cfg.data} has {len(raw)} pairs, fewer than batch_size {cfg.batch_size}")
-    if cfg.batch_size % ctx.world_size:
-        raise ValueError(f"batch_size {cfg.batch_size} must be divisible by the {ctx.world_size} DDP processes")
     data = Augmented(raw, TrainTransform(cfg.crop, cfg.jitter, _kitti_rule(cfg, raw)), cfg.on_bad_sample)
     val = ctx.dataset(cfg.val) if cfg.val is not None else None
 
