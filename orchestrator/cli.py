@@ -1,13 +1,309 @@
-"""The `orchestrate` command line."""
+"""The `orchestrate` command line: one command per job.
+
+Exit status: 0 success, 1 a stage failed, 2 bad input (pipeline, data, checkpoint), 3 the workspace is busy
+(another process holds a lock: rerun with --wait), 130 stopped by SIGINT/SIGTERM (rerun to continue).
+"""
 
 from __future__ import annotations
+
+import functools
+import json
+import os
+import sys
+from pathlib import Path
 
 import click
 
 from orchestrator import __version__
 
+EXIT_FAILED, EXIT_BAD_INPUT, EXIT_BUSY, EXIT_STOPPED = 1, 2, 3, 130
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+
+def _fail(code: int, message: str) -> None:
+    click.echo(f"error: {message}", err=True)
+    sys.exit(code)
+
+
+def handles_errors(fn):
+    """Known failures become one line on stderr and an exit status; no traceback."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        from esnet.data import DataError
+        from esnet.models import CheckpointLoadError
+
+        from .runner import StageFailed, Stopped
+        from .spec import SpecError
+        from .store import LockHeld
+
+        try:
+            return fn(*args, **kwargs)
+        except (SpecError, DataError, CheckpointLoadError) as exc:
+            _fail(EXIT_BAD_INPUT, str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+        except LockHeld as exc:
+            _fail(EXIT_BUSY, str(exc))
+        except StageFailed as exc:
+            _fail(EXIT_FAILED, str(exc))
+        except (Stopped, KeyboardInterrupt) as exc:
+            _fail(EXIT_STOPPED, str(exc) or "stopped")
+
+    return wrapper
+
+
+workspace_option = click.option(
+    "--workspace", "-w", type=click.Path(file_okay=False, path_type=Path), default=None,
+    help="Workspace folder (default: $ORCHESTRATE_WORKSPACE, else ./runs).",
+)  # fmt: skip
+set_option = click.option(
+    "--set", "overrides", multiple=True, metavar="KEY.PATH=VALUE",
+    help="Override a pipeline value, e.g. --set stages.sf.batch_size=8 (repeatable).",
+)  # fmt: skip
+seed_option = click.option(
+    "--seed", "seeds", multiple=True, type=int, help="Run with this seed instead of the file's (repeatable)."
+)
+
+
+def _load(paths, overrides, seeds):
+    """Every pipeline x seed, validated before anything is created."""
+    from .spec import load_pipeline
+
+    specs = []
+    for path in paths:
+        spec = load_pipeline(path, overrides)
+        specs.extend([spec.with_seed(s) for s in seeds] if seeds else [spec])
+    return specs
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 110})
 @click.version_option(__version__, prog_name="orchestrate")
 def main() -> None:
-    """Train ESNet stereo networks through dataset schedules declared in YAML."""
+    """Train ESNet stereo networks through dataset schedules declared in YAML, tracked in MLflow.
+
+    Typical use: `orchestrate plan pipelines/sf_ds_k.yaml`, `orchestrate run pipelines/sf_ds_k.yaml`, then
+    `orchestrate compare pipelines/*.yaml` or `orchestrate ui`.
+    """
+
+
+@main.command()
+@click.argument("pipelines", nargs=-1, required=True, type=click.Path(dir_okay=False))
+@workspace_option
+@set_option
+@seed_option
+@click.option("--wait", is_flag=True, help="Wait for locks held by another process instead of refusing.")
+@click.option("--nproc", type=click.IntRange(1, 1024), default=1, help="Run training stages under DDP (torchrun).")
+@handles_errors
+def run(pipelines, workspace, overrides, seeds, wait, nproc):
+    """Run pipelines: done stages are skipped, stages done by another schedule reused, interrupted ones resumed.
+
+    Several pipelines given together run in order and share their common prefixes. Ctrl-C or SIGTERM
+    checkpoints the running stage and stops; the same command continues.
+    """
+    from .data import Datasets
+    from .runner import Runner, plan
+    from .store import Workspace, workspace_path
+
+    specs = _load(pipelines, overrides, seeds)
+    root = workspace_path(workspace)
+    for spec in specs:  # real data must be readable before anything is created
+        plan(spec, None, Datasets(None), strict_data=True)
+    from .tracking import Tracker
+
+    ws = Workspace(root).create()
+    tracker = Tracker(ws.root)
+    runner = Runner(ws, tracker, ["orchestrate", *sys.argv[1:]], wait=wait, nproc=nproc)
+    try:
+        runner.run(specs)
+    finally:
+        tracker.close()
+    click.echo(f"done; compare with: orchestrate compare {' '.join(pipelines)}" + _ws_flag(workspace))
+
+
+def _ws_flag(workspace) -> str:
+    return f" --workspace {workspace}" if workspace else ""
+
+
+@main.command(name="plan")
+@click.argument("pipelines", nargs=-1, required=True, type=click.Path(dir_okay=False))
+@workspace_option
+@set_option
+@seed_option
+@handles_errors
+def plan_cmd(pipelines, workspace, overrides, seeds):
+    """Show what `run` would do (run, resume, reuse, skip) without running anything or needing the data."""
+    from .data import Datasets
+    from .runner import plan
+    from .store import Workspace, workspace_path
+
+    ws = Workspace(workspace_path(workspace))
+    for spec in _load(pipelines, overrides, seeds):
+        model = f"{spec.model.arch} x{spec.model.width}"
+        click.echo(f"{spec.name}  seed {spec.seed}  schedule {spec.schedule}  model {model}")
+        rows = [["stage", "kind", "from", "data", "key", "action"]]
+        for p in plan(spec, ws if ws.exists else None, Datasets(None), strict_data=False):
+            action = _ACTIONS[p.state] + (f"  {p.note}" if p.note else "")
+            rows.append([p.name, p.kind, p.upstream or "-", p.data, p.key or "?", action])
+        click.echo(_table(rows, indent="  "))
+
+
+_ACTIONS = {"done": "skip (done)", "reuse": "reuse", "resume": "resume", "run": "run", "unknown": "run"}
+
+
+def _table(rows: list[list[str]], indent: str = "") -> str:
+    widths = [max(len(str(r[i])) for r in rows) for i in range(len(rows[0]))]
+    lines = []
+    for j, r in enumerate(rows):
+        lines.append(indent + "  ".join(str(c).ljust(w) for c, w in zip(r, widths, strict=True)).rstrip())
+        if j == 0:
+            lines.append(indent + "  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+@main.command()
+@click.argument("pipelines", nargs=-1, type=click.Path(dir_okay=False))
+@workspace_option
+@set_option
+@seed_option
+@click.option("--json", "as_json", is_flag=True, help="A JSON list of {pipeline, seed, stage, key, state, ...}.")
+@handles_errors
+def status(pipelines, workspace, overrides, seeds, as_json):
+    """Each stage's state, key, checkpoint, MLflow run id and metrics (all pipelines run in the workspace when
+    none is given)."""
+    from .status import collect
+
+    rows = collect(pipelines, workspace, overrides, seeds)
+    if as_json:
+        click.echo(json.dumps(rows, indent=2))
+        return
+    table = [["pipeline", "seed", "stage", "state", "key", "run id", "metrics"]]
+    for r in rows:
+        metrics = ", ".join(f"{k}={v:.4g}" for k, v in sorted(r["metrics"].items())[:4])
+        table.append([r["pipeline"], r["seed"], r["stage"], r["state"], r["key"] or "?", r["run_id"] or "-", metrics])
+    click.echo(_table(table) if rows else "nothing has run in this workspace yet")
+
+
+@main.command()
+@click.argument("pipelines", nargs=-1, required=True, type=click.Path(dir_okay=False))
+@workspace_option
+@click.option("--metric", "metrics", multiple=True, help="Metric column(s), e.g. eval/d1_all (default: all eval).")
+@click.option("--format", "fmt", type=click.Choice(["table", "markdown", "csv", "json"]), default="table")
+@handles_errors
+def compare(pipelines, workspace, metrics, fmt):
+    """Compare schedules: one row per pipeline, final metrics as mean ± std over seeds, compute and reuse savings."""
+    from .compare import compare_table
+
+    click.echo(compare_table(pipelines, workspace, metrics, fmt))
+
+
+@main.command()
+@click.option("--checkpoint", required=True, type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--data", "data", required=True, metavar="KIND=ROOT[:SPLIT]",
+              help="kind: sceneflow, drivingstereo, kitti2015 or middlebury2014.")  # fmt: skip
+@click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path), help="Write metrics and pairs.")
+@click.option("--save-predictions", type=click.Path(file_okay=False, path_type=Path), help="One PFM per pair.")
+@click.option("--max-pairs", type=click.IntRange(1), default=None)
+@handles_errors
+def evaluate(checkpoint, data, json_out, save_predictions, max_pairs):
+    """Score a checkpoint on a dataset with the KITTI devkit metrics (pooled over pairs)."""
+    from .evaluate import evaluate_checkpoint
+
+    report = evaluate_checkpoint(checkpoint, data, save_predictions, max_pairs)
+    for k, v in report["metrics"].items():
+        click.echo(f"{k:>24}  {v:.4f}")
+    if json_out:
+        json_out.write_text(json.dumps(report, indent=2))
+
+
+@main.command()
+@click.option("--checkpoint", required=True, type=click.Path(dir_okay=False, path_type=Path))
+@click.argument("left", type=click.Path(dir_okay=False, path_type=Path))
+@click.argument("right", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--out", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help=".pfm (float32) or .png (uint16, disparity x 256, KITTI's encoding).")  # fmt: skip
+@handles_errors
+def predict(checkpoint, left, right, out):
+    """Predict the disparity of one stereo pair (any size)."""
+    from .evaluate import predict_pair
+
+    d = predict_pair(checkpoint, left, right, out)
+    click.echo(f"{out}: {d.shape[1]}x{d.shape[0]}, disparity {d.min():.2f}..{d.max():.2f} px")
+
+
+@main.command()
+@workspace_option
+@handles_errors
+def sync(workspace):
+    """Replay tracking operations spooled while MLflow was unreachable."""
+    from .store import workspace_path
+    from .tracking import Tracker
+
+    tracker = Tracker(workspace_path(workspace))
+    try:
+        report = tracker.sync()
+    finally:
+        tracker.close()
+    click.echo(f"synced: {report}")
+
+
+@main.command()
+@workspace_option
+@click.option("--host", default="127.0.0.1", show_default=True, help="Interface to bind (loopback by default).")
+@click.option("--port", type=click.IntRange(1, 65535), default=5000, show_default=True)
+@handles_errors
+def ui(workspace, host, port):
+    """Start the MLflow UI on the workspace's tracking store."""
+    from .store import workspace_path
+    from .tracking import ensure_store, tracking_uri
+
+    root = workspace_path(workspace)
+    uri = tracking_uri(root)
+    if uri.startswith("sqlite"):
+        ensure_store(root)
+    cmd = ["mlflow", "ui", "--backend-store-uri", uri, "--host", host, "--port", str(port)]
+    if uri.startswith("sqlite"):
+        cmd += ["--default-artifact-root", (root / "mlartifacts").as_uri()]
+    click.echo(f"MLflow UI on http://{host}:{port} (store {uri})")
+    os.execvp(cmd[0], cmd)
+
+
+@main.group()
+def data():
+    """Synthetic stereo worlds and dataset checks."""
+
+
+@data.command()
+@click.argument("kind", type=click.Choice(["sceneflow", "drivingstereo", "kitti2015"]))
+@click.argument("out", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--pairs", type=click.IntRange(1, 100_000), default=200, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--size", metavar="WxH", default=None, help="Image size (default: the real dataset's).")
+@handles_errors
+def synth(kind, out, pairs, seed, size):
+    """Write a synthetic world in KIND's real on-disk layout."""
+    from esnet.data.synthetic import generate
+
+    wh = None
+    if size:
+        try:
+            w, h = (int(x) for x in size.lower().split("x"))
+            wh = (w, h)
+        except ValueError:
+            _fail(EXIT_BAD_INPUT, f"--size {size!r}: expected WxH, e.g. 320x96")
+    summary = generate(kind, out, pairs=pairs, seed=seed, size=wh)
+    click.echo(json.dumps(summary, default=str))
+
+
+@data.command()
+@click.argument("kind", type=click.Choice(["sceneflow", "drivingstereo", "kitti2015", "middlebury2014"]))
+@click.argument("root", type=click.Path(path_type=Path))
+@click.option("--split", default=None, help="Split to check (default: the kind's first).")
+@handles_errors
+def check(kind, root, split):
+    """Load every sample of a dataset: counts, disparity ranges, valid-pixel density; exit 2 listing bad files."""
+    from .evaluate import check_dataset
+
+    report, bad = check_dataset(kind, root, split)
+    click.echo(report)
+    if bad:
+        for line in bad:
+            click.echo(f"bad: {line}", err=True)
+        sys.exit(EXIT_BAD_INPUT)

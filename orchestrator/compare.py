@@ -1,0 +1,81 @@
+"""`orchestrate compare`: one row per schedule, final metrics as mean ± std over seeds, compute and savings."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import statistics
+
+from .store import Workspace, workspace_path
+
+
+def rows_for(pipelines, workspace) -> tuple[list[dict], list[str]]:
+    from .spec import load_pipeline
+
+    ws = Workspace(workspace_path(workspace))
+    rows, metric_names = [], []
+    for path in pipelines:
+        spec = load_pipeline(path)
+        records = [r for r in ws.pipeline_records(spec.name) if r.get("status") == "FINISHED"] if ws.exists else []
+        values: dict[str, list[float]] = {}
+        for r in records:
+            for k, v in r.get("metrics", {}).items():
+                values.setdefault(k, []).append(float(v))
+        for k in values:
+            if k not in metric_names and k not in ("compute_s", "saved_by_reuse_s"):
+                metric_names.append(k)
+        rows.append({
+            "schedule": spec.schedule, "pipeline": spec.name, "model": spec.model.arch,
+            "seeds": sorted(r["seed"] for r in records), "values": values,
+        })  # fmt: skip
+    return rows, metric_names
+
+
+def _mean_std(values: list[float]) -> tuple[float | None, float | None]:
+    if not values:
+        return None, None
+    return statistics.fmean(values), statistics.stdev(values) if len(values) > 1 else None
+
+
+def _cell(values: list[float], digits: int = 3) -> str:
+    mean, std = _mean_std(values)
+    if mean is None:
+        return "-"
+    return f"{mean:.{digits}f}" + (f" ± {std:.{digits}f}" if std is not None else "")
+
+
+def compare_table(pipelines, workspace, metrics, fmt: str) -> str:
+    rows, names = rows_for(pipelines, workspace)
+    names = list(metrics) or names
+    if fmt == "json":
+        out = []
+        for r in rows:
+            entry = {"schedule": r["schedule"], "pipeline": r["pipeline"], "model": r["model"], "seeds": r["seeds"]}
+            for k in [*names, "compute_s", "saved_by_reuse_s"]:
+                mean, std = _mean_std(r["values"].get(k, []))
+                entry[k] = {"mean": mean, "std": std, "n": len(r["values"].get(k, []))}
+            out.append(entry)
+        return json.dumps(out, indent=2)
+    header = ["schedule", "pipeline", "model", "seeds", *names, "compute s", "saved by reuse s"]
+    body = []
+    for r in rows:
+        cells = [r["schedule"], r["pipeline"], r["model"], str(len(r["seeds"]))]
+        cells += [_cell(r["values"].get(k, [])) for k in names]
+        cells += [_cell(r["values"].get("compute_s", []), 1), _cell(r["values"].get("saved_by_reuse_s", []), 1)]
+        body.append(cells)
+    if fmt == "csv":
+        buf = io.StringIO()
+        w = csv.writer(buf)
+        w.writerow(header)
+        w.writerows(body)
+        return buf.getvalue().rstrip("\n")
+    if fmt == "markdown":
+        lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+        lines += ["| " + " | ".join(c) + " |" for c in body]
+        return "\n".join(lines)
+    from .cli import _table
+
+    missing = [r["pipeline"] for r in rows if not r["seeds"]]
+    note = f"\n(no finished run yet for: {', '.join(missing)})" if missing else ""
+    return _table([header, *body]) + note

@@ -1,0 +1,79 @@
+"""`orchestrate evaluate`, `predict` and `data check`: a checkpoint or a dataset, outside any pipeline."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from esnet.data import DataError, build_dataset, normalize, read_image, write_disparity_png, write_pfm
+from esnet.metrics import DisparityMetrics
+from esnet.models import load_model, predict
+from stages.evaluation import predictions, score
+
+KINDS = ("sceneflow", "drivingstereo", "kitti2015", "middlebury2014")
+
+
+def parse_data(text: str) -> tuple[str, Path, str | None]:
+    """`KIND=ROOT[:SPLIT]` -> (kind, root, split); DataError on a malformed value."""
+    kind, sep, rest = text.partition("=")
+    if not sep or kind not in KINDS or not rest:
+        raise DataError(f"--data {text!r}: expected KIND=ROOT[:SPLIT] with KIND one of {', '.join(KINDS)}")
+    root, split = rest, None
+    head, colon, tail = rest.rpartition(":")
+    if colon and tail and "/" not in tail:
+        root, split = head, tail
+    return kind, Path(root), split
+
+
+def evaluate_checkpoint(checkpoint: Path, data: str, save_predictions: Path | None, max_pairs: int | None) -> dict:
+    kind, root, split = parse_data(data)
+    dataset = build_dataset(kind, root, split)
+    model = load_model(checkpoint)
+    device = torch.device("cpu")
+    pairs, results = [], []
+    for r in predictions(model, dataset, device, max_pairs):
+        results.append(r)
+        entry = {"id": r.sample["id"]}
+        if "disparity" in r.sample:
+            m = DisparityMetrics()
+            m.update(r.disparity, r.sample["disparity"], r.sample["valid"], r.sample.get("fg"))
+            entry.update(m.compute())
+        pairs.append(entry)
+        if save_predictions is not None:
+            write_pfm(save_predictions / f"{r.sample['id']}.pfm", r.disparity.astype(np.float32))
+    metrics = score(results)
+    return {"checkpoint": str(checkpoint), "data": data, "metrics": metrics, "pairs": pairs}
+
+
+def predict_pair(checkpoint: Path, left: Path, right: Path, out: Path) -> np.ndarray:
+    model = load_model(checkpoint)
+    lt, rt = (torch.from_numpy(normalize(read_image(p))).permute(2, 0, 1)[None] for p in (left, right))
+    if lt.shape != rt.shape:
+        raise DataError(f"{left} is {tuple(lt.shape[-2:])} but {right} is {tuple(rt.shape[-2:])}: sizes must match")
+    d = predict(model, lt.float(), rt.float()).disparity[0, 0].numpy()
+    if out.suffix.lower() == ".png":
+        write_disparity_png(out, d)
+    else:
+        write_pfm(out, d.astype(np.float32))
+    return d
+
+
+def check_dataset(kind: str, root: Path, split: str | None) -> tuple[str, list[str]]:
+    dataset = build_dataset(kind, root, split)
+    bad, lo, hi, density = [], np.inf, -np.inf, []
+    for i in range(len(dataset)):
+        try:
+            s = dataset[i]
+        except DataError as exc:
+            bad.append(str(exc).splitlines()[0])
+            continue
+        if "disparity" in s and s["valid"].any():
+            d = s["disparity"][s["valid"]]
+            lo, hi = min(lo, float(d.min())), max(hi, float(d.max()))
+            density.append(float(s["valid"].mean()))
+    lines = [f"{kind} at {root} (split {split or 'default'}): {len(dataset)} pairs, {len(bad)} bad"]
+    if density:
+        lines.append(f"disparity {lo:.2f}..{hi:.2f} px, valid pixels {100 * np.mean(density):.1f}% on average")
+    return "\n".join(lines), bad

@@ -1,0 +1,352 @@
+"""Running pipelines: plan each stage (skip, reuse, resume, run), run it under its lock, record it atomically.
+
+State of a stage, by its key's folder in the workspace:
+  done     record.json exists (and matches final.pt): skipped if this pipeline already recorded it, else reused
+  resume   training states exist but no record: continue from the newest intact one
+  run      nothing yet
+A pipeline run is one MLflow parent run per (pipeline, seed) with one child run per stage; an interrupted
+pipeline run continues its parent run and its stages' child runs.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from esnet.data import DataError
+from stages import StageStopped, get_kind
+
+from . import __version__
+from .context import OrchestratorContext, StopFlag, warn
+from .data import Datasets
+from .graph import stage_keys, topological_order
+from .spec import PipelineSpec
+from .store import LockHeld, StageDir, Workspace, sha256_file
+
+DONE, REUSE, RESUME, RUN, UNKNOWN = "done", "reuse", "resume", "run", "unknown"
+
+
+class StageFailed(Exception):
+    """A stage raised; the message says which and why, and how to continue."""
+
+
+class Stopped(Exception):
+    """SIGINT/SIGTERM: the running stage checkpointed and every run was closed as KILLED."""
+
+
+@dataclass
+class StagePlan:
+    name: str
+    kind: str
+    upstream: str | None
+    key: str | None
+    state: str
+    data: str
+    record: dict | None = None
+    note: str = ""
+
+
+def _flatten(prefix: str, value, out: dict[str, str]) -> dict[str, str]:
+    if isinstance(value, dict):
+        for k, v in value.items():
+            _flatten(f"{prefix}.{k}" if prefix else str(k), v, out)
+    else:
+        out[prefix] = json.dumps(value) if isinstance(value, list | tuple) else str(value)
+    return out
+
+
+def plan(spec: PipelineSpec, workspace: Workspace | None, datasets: Datasets, strict_data: bool) -> list[StagePlan]:
+    """What running `spec` would do now. strict_data=False (for `plan`) tolerates absent real data."""
+    identity = datasets.identity if strict_data else datasets.identity_or_none
+    keys = stage_keys(spec, identity, __version__)
+    previous = workspace.pipeline_record(spec.name, spec.seed) if workspace and workspace.exists else None
+    mine = (previous or {}).get("stages", {})
+    out = []
+    for name in topological_order(spec):
+        st = spec.stages[name]
+        key = keys[name]
+        data = ", ".join(str(r) for r in st.data_refs()) or "-"
+        p = StagePlan(name, st.kind, st.upstream, key, RUN, data)
+        if key is None:
+            p.state, p.note = UNKNOWN, "dataset not found here: key unknown"
+        elif workspace is not None and workspace.exists:
+            sd = workspace.stage(key)
+            try:
+                p.record = sd.record()
+            except ValueError as exc:
+                p.note = f"damaged record, will redo ({exc})"
+            if p.record is not None:
+                done_here = mine.get(name, {}).get("key") == key and bool(mine[name].get("run_id"))
+                p.state = DONE if done_here else REUSE
+                if p.state == REUSE:
+                    p.note = f"from {p.record.get('pipeline')}:{p.record.get('stage')}"
+            elif sd.has_checkpoints():
+                p.state = RESUME
+        out.append(p)
+    return out
+
+
+@dataclass
+class Runner:
+    workspace: Workspace
+    tracker: object
+    command: list[str]  # the command line to print when asking the user to continue
+    wait: bool = False
+    nproc: int = 1
+    stop: StopFlag = field(default_factory=StopFlag)
+    out: Callable[[str], None] = print
+
+    def run(self, specs: Iterable[PipelineSpec]) -> list[dict]:
+        summaries = []
+        with _signals(self.stop):
+            for spec in specs:
+                summaries.append(self.run_pipeline(spec))
+        return summaries
+
+    def continue_hint(self) -> str:
+        return shlex.join(self.command)
+
+    # --------------------------------------------------------------------------------------------- one pipeline
+    def run_pipeline(self, spec: PipelineSpec) -> dict:
+        ws = self.workspace
+        datasets = Datasets(ws)
+        with ws.pipeline_lock(spec.name, spec.seed).acquire(wait=self.wait, note={"pipeline": str(spec.path)}):
+            stages = plan(spec, ws, datasets, strict_data=True)
+            previous = ws.pipeline_record(spec.name, spec.seed) or {}
+            keys = {p.name: p.key for p in stages}
+            label = f"{spec.name} (seed {spec.seed}, {spec.schedule})"
+            if (
+                previous.get("status") == "FINISHED"
+                and previous.get("keys") == keys
+                and all(p.state == DONE for p in stages)
+            ):
+                self.out(f"{label}: up to date, nothing to run")
+                return previous
+            resume_parent = previous.get("parent_run_id") if previous.get("keys") == keys else None
+            if previous.get("status") == "FINISHED":
+                resume_parent = None
+            parent = self.tracker.start_pipeline_run(
+                spec.experiment,
+                f"{spec.name}-seed{spec.seed}",
+                tags={
+                    "pipeline": spec.name,
+                    "schedule": spec.schedule,
+                    "model": spec.model.arch,
+                    "seed": str(spec.seed),
+                    "pipeline_file": str(spec.path),
+                },  # fmt: skip
+                params=_flatten("", {k: v for k, v in spec.resolved.items() if k != "stages"}, {}),
+                resume_run_id=resume_parent,
+            )
+            if resume_parent is None:
+                import yaml
+
+                self.tracker.log_text(parent, yaml.safe_dump(spec.resolved, sort_keys=False), "pipeline.resolved.yaml")
+            record = {
+                "pipeline": spec.name,
+                "path": str(spec.path),
+                "schedule": spec.schedule,
+                "model": spec.model.model_dump(mode="json"),
+                "seed": spec.seed,
+                "experiment": spec.experiment,
+                "parent_run_id": parent,
+                "status": "RUNNING",
+                "keys": keys,
+                "stages": {k: v for k, v in previous.get("stages", {}).items() if v.get("key") == keys.get(k)},
+                "started": previous.get("started") if resume_parent else time.time(),
+            }
+            ws.write_pipeline_record(spec.name, spec.seed, record)
+            self.out(f"{label}: {len(stages)} stages")
+            status = "FAILED"
+            try:
+                for i, p in enumerate(stages, 1):
+                    info = self._run_stage(spec, p, datasets, parent, record, f"[{i}/{len(stages)}]")
+                    record["stages"][p.name] = info
+                    ws.write_pipeline_record(spec.name, spec.seed, record)
+                status = "FINISHED"
+            except (Stopped, StageStopped):
+                status = "KILLED"
+                raise Stopped(f"{label}: stopped; continue with: {self.continue_hint()}") from None
+            finally:
+                record["status"] = status
+                final = _final_metrics(spec, record)
+                record["metrics"] = final
+                if status == "FINISHED":
+                    self.tracker.log_metrics(parent, final, 0)
+                self.tracker.end_run(parent, status)
+                self.tracker.flush()
+                ws.write_pipeline_record(spec.name, spec.seed, record)
+            return record
+
+    # ------------------------------------------------------------------------------------------------ one stage
+    def _run_stage(self, spec, p: StagePlan, datasets, parent: str, record: dict, counter: str) -> dict:
+        ws = self.workspace
+        st = spec.stages[p.name]
+        sd = ws.stage(p.key)
+        sd.root.mkdir(parents=True, exist_ok=True)
+        lock = sd.lock()
+        try:
+            lock.acquire(wait=self.wait, note={"pipeline": str(spec.path), "stage": p.name})
+        except LockHeld as exc:
+            raise LockHeld(f"stage {p.name}: {exc}") from None
+        with lock:
+            if lock.stale:
+                warn(f"stage {p.name}: taking over the lock left by dead process {lock.stale.get('pid')}")
+            try:
+                done = sd.record()
+            except ValueError as exc:
+                warn(f"stage {p.name}: {exc}; redoing the stage from its newest checkpoint")
+                sd.record_path.unlink(missing_ok=True)
+                done = None
+            mine = record["stages"].get(p.name, {})
+            if done is not None and mine.get("key") == p.key and mine.get("run_id"):
+                self.out(f"{counter} {p.name}: done (key {p.key}), skipped")
+                return {**mine, "state": DONE, "spent_s": 0.0, "saved_s": 0.0}
+            if done is not None:
+                return self._reuse(spec, p, done, parent, counter)
+            return self._execute(spec, st, p, sd, datasets, parent, record, counter)
+
+    def _reuse(self, spec, p: StagePlan, done: dict, parent: str, counter: str) -> dict:
+        self.out(f"{counter} {p.name}: reused (key {p.key}, from {done.get('pipeline')}:{done.get('stage')})")
+        run_id = self.tracker.start_stage_run(
+            parent, spec.experiment, p.name,
+            tags={"stage": p.name, "stage_key": p.key, "kind": p.kind, "reused_from": str(done.get("run_id")),
+                  "checkpoint_path": str(done.get("checkpoint_path") or ""),
+                  "checkpoint_sha256": str(done.get("sha256") or "")},
+            params={},
+        )  # fmt: skip
+        if done.get("metrics"):
+            self.tracker.log_metrics(run_id, done["metrics"], 0)
+        self.tracker.end_run(run_id, "FINISHED")
+        return {"key": p.key, "state": REUSE, "run_id": run_id, "metrics": done.get("metrics", {}),
+                "spent_s": 0.0, "saved_s": float(done.get("seconds", 0.0)), "kind": p.kind}  # fmt: skip
+
+    def _execute(self, spec, st, p: StagePlan, sd: StageDir, datasets, parent, record, counter) -> dict:
+        resuming = sd.has_checkpoints()
+        info = sd.run_info()
+        upstream = None
+        if st.upstream is not None:
+            up_key = record["keys"][st.upstream]
+            upstream = self.workspace.stage(up_key).final
+        run_id = self.tracker.start_stage_run(
+            parent, spec.experiment, p.name,
+            tags={"stage": p.name, "stage_key": p.key, "kind": p.kind, "pipeline": spec.name},
+            params=_flatten("", st.config.model_dump(mode="json"), {}),
+            resume_run_id=info.get("run_id"),
+        )  # fmt: skip
+        sd.write_run_info({"run_id": run_id, "pipeline": spec.name, "stage": p.name})
+        self.out(f"{counter} {p.name}: {'resuming' if resuming else 'running'} {p.kind} (key {p.key})")
+        ctx = OrchestratorContext(
+            name=p.name, config=st.config, model=spec.model, seed=spec.seed, work_dir=sd.root, upstream=upstream,
+            spec=spec, datasets=datasets, tracker=self.tracker, run_id=run_id, stop=self.stop,
+        )  # fmt: skip
+        kind = get_kind(st.kind)
+        started = time.perf_counter()
+        try:
+            if self.nproc > 1 and kind.trains:
+                result = self._distributed(spec, p, run_id)
+            else:
+                result = kind.run(ctx)
+        except StageStopped:
+            self.tracker.end_run(run_id, "KILLED")
+            raise
+        except Exception as exc:
+            self.tracker.end_run(run_id, "FAILED")
+            where = f"stage {p.name} ({p.kind}) failed: {type(exc).__name__}: {exc}"
+            hint = f"fix it, then `{self.continue_hint()}` continues from the last checkpoint"
+            raise StageFailed(f"{where}; {hint}") from exc
+        wall = time.perf_counter() - started
+        for art in result.artifacts:
+            self.tracker.log_artifact(run_id, art, "visualizations")
+        sha = sha256_file(result.checkpoint) if result.checkpoint else None
+        done = {
+            "key": p.key, "kind": p.kind, "stage": p.name, "pipeline": spec.name, "run_id": run_id,
+            "checkpoint": result.checkpoint.name if result.checkpoint else None,
+            "checkpoint_path": str(result.checkpoint) if result.checkpoint else None, "sha256": sha,
+            "metrics": result.metrics, "seconds": result.seconds, "version": __version__, "finished": time.time(),
+        }  # fmt: skip
+        if sha:
+            self.tracker.set_tags(run_id, {"checkpoint_path": str(result.checkpoint), "checkpoint_sha256": sha})
+        self.tracker.log_metrics(run_id, {f"final/{k}": v for k, v in result.metrics.items()}, 0)
+        sd.write_record(done)  # the stage is done from here on
+        self.tracker.end_run(run_id, "FINISHED")
+        ctx.checkpoints.prune()
+        return {"key": p.key, "state": RESUME if resuming else RUN, "run_id": run_id, "metrics": result.metrics,
+                "spent_s": wall, "saved_s": 0.0, "kind": p.kind}  # fmt: skip
+
+    def _distributed(self, spec: PipelineSpec, p: StagePlan, run_id: str):
+        """Run a training stage under torchrun with `nproc` processes (orchestrator.worker)."""
+        from stages.base import StageResult
+
+        sd = self.workspace.stage(p.key)
+        job = sd.root / "job.json"
+        job.write_text(json.dumps({
+            "workspace": str(self.workspace.root), "pipeline": str(spec.path), "resolved": spec.resolved,
+            "stage": p.name, "key": p.key, "run_id": run_id, "seed": spec.seed,
+        }))  # fmt: skip
+        cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={self.nproc}",
+               "-m", "orchestrator.worker", str(job)]  # fmt: skip
+        self.tracker.flush()
+        proc = subprocess.Popen(cmd, env={**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")})
+        while proc.poll() is None:
+            if self.stop.is_set():
+                proc.send_signal(signal.SIGTERM)
+                proc.wait()
+                raise StageStopped(f"stage {p.name} stopped")
+            time.sleep(0.2)
+        result_path = sd.root / "result.json"
+        if proc.returncode != 0 or not result_path.exists():
+            raise RuntimeError(f"torchrun exited with status {proc.returncode}")
+        res = json.loads(result_path.read_text())
+        result_path.unlink()
+        return StageResult(Path(res["checkpoint"]) if res["checkpoint"] else None, res["metrics"], res["seconds"])
+
+
+def _final_metrics(spec: PipelineSpec, record: dict) -> dict[str, float]:
+    """Metrics copied onto the parent run: each evaluate stage's (`eval/<m>` when there is one, else
+    `<stage>/<m>`), compute spent and saved by reuse."""
+    stages = record["stages"]
+    evals = [n for n in topological_order(spec) if spec.stages[n].kind == "evaluate" and n in stages]
+    out: dict[str, float] = {}
+    for n in evals:
+        prefix = "eval" if len(evals) == 1 else n
+        for k, v in stages[n].get("metrics", {}).items():
+            out[f"{prefix}/{k}"] = float(v)
+    out["compute_s"] = sum(float(s.get("spent_s", 0.0)) for s in stages.values())
+    out["saved_by_reuse_s"] = sum(float(s.get("saved_s", 0.0)) for s in stages.values())
+    return out
+
+
+class _signals:
+    """First SIGINT/SIGTERM: ask the running stage to checkpoint and stop. Second: stop at once."""
+
+    def __init__(self, stop: StopFlag) -> None:
+        self.stop = stop
+        self.previous = {}
+
+    def __enter__(self):
+        def handler(signum, frame):
+            if self.stop.is_set():
+                raise KeyboardInterrupt
+            self.stop.set(signum)
+            print(f"\n{signal.Signals(signum).name}: checkpointing and stopping (again to abort)", file=sys.stderr)
+
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self.previous[sig] = signal.signal(sig, handler)
+        return self
+
+    def __exit__(self, *exc):
+        for sig, h in self.previous.items():
+            signal.signal(sig, h)
+
+
+def describe_data_error(exc: DataError) -> str:
+    return str(exc).splitlines()[0]

@@ -1,0 +1,55 @@
+"""`orchestrate status`: what the workspace knows about each pipeline's stages."""
+
+from __future__ import annotations
+
+from .data import Datasets
+from .runner import plan
+from .store import Workspace, workspace_path
+
+_STATE = {"done": "done", "reuse": "done (reusable)", "resume": "interrupted", "run": "pending", "unknown": "unknown"}
+
+
+def collect(pipelines, workspace, overrides, seeds) -> list[dict]:
+    """One row per (pipeline, seed, stage): pipeline, seed, stage, key, state, checkpoint, run_id, metrics."""
+    ws = Workspace(workspace_path(workspace))
+    rows = []
+    if pipelines:
+        from .cli import _load
+
+        for spec in _load(pipelines, overrides, seeds):
+            record = ws.pipeline_record(spec.name, spec.seed) or {} if ws.exists else {}
+            for p in plan(spec, ws if ws.exists else None, Datasets(None), strict_data=False):
+                rows.append(_row(ws, spec.name, spec.seed, p.name, p.key, _state(ws, p), record))
+        return rows
+    if not ws.exists:
+        return rows
+    for folder in sorted((ws.root / "pipelines").iterdir()):
+        for record in ws.pipeline_records(folder.name):
+            for name, info in record.get("stages", {}).items():
+                state = "done" if info.get("key") and ws.stage(info["key"]).record_path.exists() else "interrupted"
+                rows.append(_row(ws, record["pipeline"], record["seed"], name, info.get("key"), state, record))
+    return rows
+
+
+def _state(ws: Workspace, p) -> str:
+    if p.key is not None and ws.exists and p.state in ("resume", "run") and ws.stage(p.key).lock().held():
+        return "running"
+    return _STATE[p.state]
+
+
+def _row(ws: Workspace, pipeline: str, seed: int, stage: str, key, state: str, record: dict) -> dict:
+    info = record.get("stages", {}).get(stage, {}) if record.get("keys", {}).get(stage) == key else {}
+    checkpoint = None
+    if key is not None and ws.exists:
+        final = ws.stage(key).final
+        checkpoint = str(final) if final.exists() else None
+    return {
+        "pipeline": pipeline,
+        "seed": seed,
+        "stage": stage,
+        "key": key,
+        "state": state,
+        "checkpoint": checkpoint,
+        "run_id": info.get("run_id"),
+        "metrics": info.get("metrics", {}),
+    }

@@ -1,0 +1,7 @@
+# SF+K: Scene Flow (4 rounds), then KITTI fine-tuning; validated on the authors' 20-image KITTI split.
+extends: base.yaml
+name: esnet_sf_k
+stages:
+  sf: {kind: train, data: "sf:train", val: "sf:test", preset: sceneflow, crop: [384, 768], batch_size: 16}
+  k: {kind: finetune, from: sf, data: "k:train", crop: [256, 512], batch_size: 16}
+  k_val: {kind: evaluate, from: k, data: "k:val"}

@@ -1,0 +1,7 @@
+extends: base.yaml
+name: smoke_sf_k
+stages:
+  sf: {kind: train, data: "sf:train", val: "sf:test", batch_size: 2, crop: [64, 128],
+       rounds: [{weights: [0.6, 0.3, 0.1, 0, 0, 0, 0], iterations: 6}, {weights: [1, 0, 0, 0, 0, 0, 0], iterations: 4}]}
+  k: {kind: finetune, from: sf, data: "k:train", batch_size: 2, crop: [64, 128], iterations_per_round: 3}
+  k_val: {kind: evaluate, from: k, data: "k:val", visualize: 1}
