@@ -260,45 +260,50 @@ def _prepare(surfaces: list[_Surface], rng: np.random.Generator, W: int, H: int)
 
 
 def _zbuffer(
-    surfaces: list[_Surface], W: int, H: int, t: int, X: np.ndarray | None = None
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    surfaces: list[_Surface], W: int, H: int, t: int, X: np.ndarray | None = None, slack: tuple = (0.0, 0.0)
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
     """Nearest surface seen by view t (0 left, 1 right) at view columns X (H, W) float32, or the pixel grid.
 
-    Returns disparity (H, W) float32 px (-inf where nothing), surface index (H, W) int16 (-1 where nothing),
-    and the left-image x of the seen surface point (H, W) float32.
+    slack = (s0, s1) promises X - x in [s0, s1] for every pixel column x, so that each surface is evaluated
+    only on the columns that can see it. Returns disparity (H, W) float32 px (-inf where nothing) and, for
+    the pixel grid only, the surface index (H, W) int16 (-1 where nothing) and the left-image x of the seen
+    surface point (H, W) float32.
     """
+    grid = X is None
     disp = np.full((H, W), -np.inf, _F32)
-    sid = np.full((H, W), -1, np.int16)
-    xl_out = np.zeros((H, W), _F32)
+    sid = np.full((H, W), -1, np.int16) if grid else None
+    xl_out = np.zeros((H, W), _F32) if grid else None
     for i, s in enumerate(surfaces):
         r0, r1 = s.rows(H)
         if r0 >= r1:
             continue
         a, b, c = s.plane
         y = np.arange(r0, r1, dtype=_F32)[:, None]
-        if X is None:
-            c0, c1 = 0, W
-            xa, xb = s.shape.x_range
-            if t and np.isfinite(xa) and np.isfinite(xb):
-                dmin, dmax = s.disparity_range(xa, xb, r0, r1 - 1)
-                xa, xb = xa - dmax, xb - dmin
-            if np.isfinite(xa):
-                c0 = max(0, int(np.floor(xa)))
-            if np.isfinite(xb):
-                c1 = min(W, int(np.ceil(xb)) + 1)
-            if c0 >= c1:
-                continue
-            xq = np.broadcast_to(np.arange(c0, c1, dtype=_F32)[None, :], (r1 - r0, c1 - c0))
-        else:
-            c0, c1 = 0, W
-            xq = X[r0:r1]
-        xl = (xq + _F32(t) * (_F32(b) * y + _F32(c))) / _F32(1 - t * a) if t else np.array(xq, _F32)
+        # The surface's column range in view t, then the pixel columns whose query may fall in it.
+        xa, xb = s.shape.x_range
+        if t and np.isfinite(xa) and np.isfinite(xb):
+            dmin, dmax = s.disparity_range(xa, xb, r0, r1 - 1)
+            xa, xb = xa - dmax, xb - dmin
+        c0 = max(0, int(np.floor(xa - slack[1]))) if np.isfinite(xa) else 0
+        c1 = min(W, int(np.ceil(xb - slack[0])) + 1) if np.isfinite(xb) else W
+        if c0 >= c1:
+            continue
+        xq = np.arange(c0, c1, dtype=_F32)[None, :] if grid else X[r0:r1, c0:c1]
+        xl = (xq + (_F32(b) * y + _F32(c))) / _F32(1 - a) if t else np.broadcast_to(xq, (r1 - r0, c1 - c0))
         d = _F32(a) * xl + _F32(b) * y + _F32(c)
+        if i == 0 and isinstance(s.shape, _Everywhere) and d.shape == disp.shape:
+            # The first surface covers everything (background plane, sky): no comparisons needed.
+            disp[:] = d
+            if grid:
+                sid[:] = 0
+                xl_out[:] = xl
+            continue
         cur = disp[r0:r1, c0:c1]
         better = s.shape.contains(xl, y) & (d > cur)
         np.copyto(cur, d, where=better)
-        np.copyto(sid[r0:r1, c0:c1], np.int16(i), where=better)
-        np.copyto(xl_out[r0:r1, c0:c1], xl, where=better)
+        if grid:
+            np.copyto(sid[r0:r1, c0:c1], np.int16(i), where=better)
+            np.copyto(xl_out[r0:r1, c0:c1], xl, where=better)
     return disp, sid, xl_out
 
 
@@ -331,8 +336,8 @@ def _atlas(surfaces: list[_Surface]) -> tuple[np.ndarray, np.ndarray, np.ndarray
 def _shade(atlas: tuple, sid: np.ndarray, xl: np.ndarray) -> np.ndarray:
     """Colour (H, W, 3) float32 of a view from its z-buffer (surface index and left-image x per pixel).
 
-    Textures are sampled bicubically; rows are integers in both views, so only x is interpolated. The
-    textures carry >= 3 px of margin, so the cubic taps never reach a neighbour in the atlas.
+    Textures are sampled bilinearly (they are band-limited, see _pyramid); rows are integers in both views,
+    so only x is interpolated, and the textures' >= 3 px margins keep the taps off their atlas neighbours.
     """
     tex, off_u, off_v = atlas
     H, W = sid.shape
@@ -340,31 +345,26 @@ def _shade(atlas: tuple, sid: np.ndarray, xl: np.ndarray) -> np.ndarray:
     my = np.arange(H, dtype=_F32)[:, None] + off_v[sid]
     if tex.shape[0] >= 32767 or tex.shape[1] >= 32767:  # cv2.remap's limit; never reached at real sizes
         raise ValueError(f"texture atlas too large: {tex.shape}")
-    return cv2.remap(tex, mx, my, cv2.INTER_CUBIC, borderMode=cv2.BORDER_CONSTANT)
+    return cv2.remap(tex, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
 
 
-def _render(surfaces: list[_Surface], W: int, H: int) -> dict:
-    """Both views, dense disparities of both, true occlusion masks of both (H, W) and left surface ids."""
+def _render(surfaces: list[_Surface], W: int, H: int, right_occlusion: bool = True) -> dict:
+    """Both views, dense disparities of both, true occlusion masks (H, W) bool and left surface ids."""
     dl, sl, xll = _zbuffer(surfaces, W, H, 0)
     dr, sr, xlr = _zbuffer(surfaces, W, H, 1)
     cols = np.arange(W, dtype=_F32)[None, :]
+    dmax = float(max(dl.max(), dr.max()))
     # Left pixel: the right view at x - d must show a surface no nearer than the pixel's own.
     xr = cols - dl
-    seen_r, _, _ = _zbuffer(surfaces, W, H, 1, X=xr)
-    occ_l = (xr < 0) | (seen_r > dl + _OCC_TOL)
-    xq = cols + dr
-    seen_l, _, _ = _zbuffer(surfaces, W, H, 0, X=xq)
-    occ_r = (xq > W - 1) | (seen_l > dr + _OCC_TOL)
+    seen_r, _, _ = _zbuffer(surfaces, W, H, 1, X=xr, slack=(-dmax, 0.0))
+    out = {"disp_left": dl, "disp_right": dr, "occ_left": (xr < 0) | (seen_r > dl + _OCC_TOL), "sid_left": sl}
+    if right_occlusion:
+        xq = cols + dr
+        seen_l, _, _ = _zbuffer(surfaces, W, H, 0, X=xq, slack=(0.0, dmax))
+        out["occ_right"] = (xq > W - 1) | (seen_l > dr + _OCC_TOL)
     atlas = _atlas(surfaces)
-    return {
-        "left": _shade(atlas, sl, xll),
-        "right": _shade(atlas, sr, xlr),
-        "disp_left": dl,
-        "disp_right": dr,
-        "occ_left": occ_l,
-        "occ_right": occ_r,
-        "sid_left": sl,
-    }
+    out["left"], out["right"] = _shade(atlas, sl, xll), _shade(atlas, sr, xlr)
+    return out
 
 
 # ============================================================================================ textures
@@ -373,22 +373,22 @@ def _render(surfaces: list[_Surface], W: int, H: int) -> dict:
 def _uniform01(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
     """Uniform [0, 1) on 256 levels, float32, drawn as random bytes (several times cheaper than floats)."""
     n = np.frombuffer(rng.bytes(int(np.prod(shape))), np.uint8).reshape(shape)
-    return cv2.scaleAdd(n.astype(_F32), 1 / 256, np.full(shape, 0.5 / 256, _F32)).reshape(shape)
+    return cv2.addWeighted(n, 1 / 256, n, 0.0, 0.5 / 256, dtype=cv2.CV_32F).reshape(shape)
 
 
 def _white(rng: np.random.Generator, shape: tuple[int, ...], std: float) -> np.ndarray:
     """Zero-mean uniform white noise of the given std, float32 (256 levels; once smoothed into textures or
     added to a rendered image, as good as Gaussian noise for matching purposes, and much cheaper)."""
-    n = np.frombuffer(rng.bytes(int(np.prod(shape))), np.uint8).reshape(shape).astype(_F32)
+    n = np.frombuffer(rng.bytes(int(np.prod(shape))), np.uint8).reshape(shape)
     scale = std / np.sqrt((256**2 - 1) / 12)  # uniform on {0..255}: mean 127.5, std sqrt((256^2 - 1) / 12)
-    return cv2.scaleAdd(n, float(scale), np.full(shape, -127.5 * scale, _F32)).reshape(shape)
+    return cv2.addWeighted(n, scale, n, 0.0, -127.5 * scale, dtype=cv2.CV_32F).reshape(shape)
 
 
 def _pyramid(rng: np.random.Generator, h: int, w: int, amps: tuple[float, ...], ch: int = 1) -> np.ndarray:
     """Sum of smooth random octaves (h, w, ch) float32; amps[l - 1] = std of the octave with ~2**l px features.
 
-    Built coarse to fine with Gaussian pyramid up-sampling (fast, smooth, band-limited: resampling it with
-    cubic interpolation in the other view is faithful).
+    Built coarse to fine with Gaussian pyramid up-sampling (fast, smooth and band-limited, so resampling it
+    by linear interpolation in the other view is faithful).
     """
     sizes = [(h, w)]
     for _ in amps:
@@ -832,10 +832,13 @@ def make_pair(
     size: tuple[int, int] | None = None,
     split: str = "train",
     subset: str | None = None,
+    *,
+    right_occlusion: bool = True,
 ) -> dict:
     """Render one synthetic pair in memory (what ``generate`` writes for that pair).
 
     subset: sceneflow ``FlyingThings3D`` (default), ``Monkaa`` or ``Driving``; ignored otherwise.
+    right_occlusion: also compute ``occlusion_right`` (one more visibility pass; only Scene Flow writes it).
     Returns numpy arrays, all (H, W[, 3]): ``left``, ``right`` uint8 RGB as written (finalpass for Scene
     Flow); ``left_clean``, ``right_clean`` uint8 without photometric differences; ``disparity``,
     ``disparity_right`` float32 dense px; ``occlusion``, ``occlusion_right`` bool (True = not visible in the
@@ -854,7 +857,7 @@ def make_pair(
     else:
         surfaces = _road_scene(rng, W, H)
     _prepare(surfaces, rng, W, H)
-    r = _render(surfaces, W, H)
+    r = _render(surfaces, W, H, right_occlusion)
     left_clean, right_clean = _to_uint8(r["left"]), _to_uint8(r["right"])
     out = {
         "left": _camera(rng, r["left"]),
@@ -864,9 +867,10 @@ def make_pair(
         "disparity": r["disp_left"],
         "disparity_right": r["disp_right"],
         "occlusion": r["occ_left"],
-        "occlusion_right": r["occ_right"],
         "fg": _labels(surfaces, r["sid_left"]),
     }
+    if right_occlusion:
+        out["occlusion_right"] = r["occ_right"]
     if kind == "sceneflow":
         out["valid"] = r["disp_left"] > 0
     else:
@@ -895,7 +899,9 @@ class _Task:
 
 
 def _run_task(task: _Task) -> None:
-    p = make_pair(task.kind, task.seed, task.index, task.size, task.split, task.subset)
+    p = make_pair(
+        task.kind, task.seed, task.index, task.size, task.split, task.subset, right_occlusion=task.kind == "sceneflow"
+    )
     for role, path in task.paths:
         if role in ("left", "right", "left_clean", "right_clean"):
             write_image(path, p[role])
