@@ -1,0 +1,10 @@
+# The demo's synthetic world and a quarter-width ESNet: all four schedules run in about 10 minutes on 2 CPU cores.
+# The worlds are generated into the workspace on first use (runs/data/<identity>).
+experiment: demo-schedules
+seed: 0
+model: {arch: esnet, width: 0.25}
+runtime: {num_workers: 1, log_every: 10, checkpoint_every: 50}
+datasets:
+  sf: {kind: sceneflow, synthetic: {pairs: 48, seed: 11, size: [384, 192], test_pairs: 6}}
+  ds: {kind: drivingstereo, synthetic: {pairs: 48, seed: 12, size: [384, 192], test_pairs: 6}}
+  k: {kind: kitti2015, synthetic: {pairs: 60, seed: 13, size: [448, 192], test_pairs: 4}}
