@@ -271,5 +271,10 @@ def test_refuses_to_overwrite_foreign_data(tmp_path):
     (tmp_path / "training").mkdir()
     with pytest.raises(FileExistsError):
         generate("kitti2015", tmp_path, pairs=1, size=(96, 64))
+    # A synthetic run of another kind in the same root does not license deleting training/ either.
+    (tmp_path / "synthetic.json").write_text('{"kind": "sceneflow"}')
+    with pytest.raises(FileExistsError):
+        generate("kitti2015", tmp_path, pairs=1, size=(96, 64))
+    assert (tmp_path / "training").is_dir()
     with pytest.raises(ValueError):
         generate("middlebury", tmp_path / "x", pairs=1)

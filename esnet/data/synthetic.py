@@ -1139,11 +1139,17 @@ def generate(
 
 
 def _clear(root: Path, kind: str) -> None:
-    """Remove this kind's folders from an earlier synthetic run; refuse to touch anything else."""
+    """Remove this kind's folders from an earlier synthetic run of the same kind; refuse to touch anything else."""
     present = [root / n for n in _TOP_LEVEL[kind] if (root / n).exists()]
     if not present:
         return
-    if not (root / _MANIFEST).is_file():
-        raise FileExistsError(f"{root}: already holds {present[0].name}/ and is not a synthetic dataset root")
+    try:
+        earlier = json.loads((root / _MANIFEST).read_text()).get("kind")
+    except (OSError, ValueError, AttributeError):
+        earlier = None
+    if earlier != kind:
+        raise FileExistsError(
+            f"{root}: already holds {present[0].name}/ and is not a synthetic {kind} root (no matching {_MANIFEST})"
+        )
     for p in present:
         shutil.rmtree(p)
