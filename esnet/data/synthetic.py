@@ -310,10 +310,12 @@ def _zbuffer(
 def _atlas(surfaces: list[_Surface]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pack all textures into one image (shelves, tallest first) so a view is shaded by a single remap.
 
-    Returns the atlas (h, w, 3) float32 and, per surface index (plus a last entry for "no surface"), the
-    offsets to add to (left x - u0, row - v0) to get atlas coordinates.
+    Returns the atlas (h, w, 3) float32 and two 256-entry lookup tables (float32, by surface index; entry
+    255 = "no surface") of the offsets to add to (left x, row) to get atlas coordinates.
     """
     n = len(surfaces)
+    if n >= 255:
+        raise ValueError(f"at most 254 surfaces per scene, got {n}")
     width = max(32, max(s.tex.shape[1] for s in surfaces))
     order = sorted(range(n), key=lambda i: -surfaces[i].tex.shape[0])
     place = [(0, 0)] * n
@@ -328,9 +330,21 @@ def _atlas(surfaces: list[_Surface]) -> tuple[np.ndarray, np.ndarray, np.ndarray
     for i, s in enumerate(surfaces):
         h, w = s.tex.shape[:2]
         atlas[place[i][1] : place[i][1] + h, place[i][0] : place[i][0] + w] = s.tex
-    off_u = np.array([place[i][0] - s.u0 for i, s in enumerate(surfaces)] + [0.0], _F32)
-    off_v = np.array([place[i][1] - s.v0 for i, s in enumerate(surfaces)] + [-1e6], _F32)
+    off_u = _table([place[i][0] - s.u0 for i, s in enumerate(surfaces)], 0.0, _F32)
+    off_v = _table([place[i][1] - s.v0 for i, s in enumerate(surfaces)], -1e6, _F32)
     return atlas, off_u, off_v
+
+
+def _table(values: list, missing, dtype) -> np.ndarray:
+    """256-entry lookup table by surface index for cv2.LUT (much faster than numpy fancy indexing)."""
+    t = np.full(256, missing, dtype)
+    t[: len(values)] = values
+    return t
+
+
+def _lookup(table: np.ndarray, sid: np.ndarray) -> np.ndarray:
+    """table[sid] for surface indices (H, W) int16, -1 (no surface) mapping to entry 255."""
+    return cv2.LUT(sid.astype(np.uint8), table)
 
 
 def _shade(atlas: tuple, sid: np.ndarray, xl: np.ndarray) -> np.ndarray:
@@ -341,8 +355,8 @@ def _shade(atlas: tuple, sid: np.ndarray, xl: np.ndarray) -> np.ndarray:
     """
     tex, off_u, off_v = atlas
     H, W = sid.shape
-    mx = xl + off_u[sid]
-    my = np.arange(H, dtype=_F32)[:, None] + off_v[sid]
+    mx = xl + _lookup(off_u, sid)
+    my = _lookup(off_v, sid) + np.arange(H, dtype=_F32)[:, None]
     if tex.shape[0] >= 32767 or tex.shape[1] >= 32767:  # cv2.remap's limit; never reached at real sizes
         raise ValueError(f"texture atlas too large: {tex.shape}")
     return cv2.remap(tex, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
@@ -784,8 +798,8 @@ def _to_uint8(img: np.ndarray) -> np.ndarray:
 
 def _lidar_ok(surfaces: list[_Surface], sid: np.ndarray, disp: np.ndarray, W: int) -> np.ndarray:
     """Pixels a LiDAR would return from: not sky/far layer, and within range (d >= 0.004 W)."""
-    ok_surface = np.array([s.lidar for s in surfaces] + [False])
-    return ok_surface[sid] & (disp >= 0.004 * W)
+    ok_surface = _table([s.lidar for s in surfaces], False, np.uint8)
+    return (_lookup(ok_surface, sid) > 0) & (disp >= 0.004 * W)
 
 
 def _kitti_mask(rng: np.random.Generator, base: np.ndarray, labels: np.ndarray, y_h: float) -> np.ndarray:
@@ -812,8 +826,7 @@ def _kitti_mask(rng: np.random.Generator, base: np.ndarray, labels: np.ndarray, 
 
 
 def _labels(surfaces: list[_Surface], sid: np.ndarray) -> np.ndarray:
-    lab = np.array([s.label for s in surfaces] + [0], np.uint8)
-    return lab[sid]
+    return _lookup(_table([s.label for s in surfaces], 0, np.uint8), sid)
 
 
 # ============================================================================================ pairs
@@ -1012,7 +1025,7 @@ def _kitti_tasks(root: Path, pairs: int, test_pairs: int, size, seed) -> list[_T
 # Worker processes are fresh interpreters started with subprocess, not multiprocessing: fork deadlocks in
 # OpenCV when the parent has used its thread pool, and spawn/forkserver re-import the caller's __main__ (which
 # breaks unguarded scripts). The bootstrap registers the esnet and esnet.data packages without running their
-# __init__ (which imports torch: seconds per worker), then reads its shard of tasks as JSON from stdin.
+# __init__ (which imports torch: seconds per worker), then reads the task list as JSON from stdin.
 _BOOTSTRAP = """
 import sys, types
 for name in ("esnet", "esnet.data"):
@@ -1024,54 +1037,61 @@ _worker_main()
 """
 
 
+def _claim_and_run(tasks: list[_Task], claims: str) -> None:
+    """Run every task this process manages to claim first (an O_EXCL file per task): dynamic load balancing
+    between processes, without any shared state beyond the claims folder."""
+    for i, task in enumerate(tasks):
+        try:
+            os.close(os.open(os.path.join(claims, str(i)), os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+        except FileExistsError:
+            continue
+        _run_task(task)
+
+
 def _worker_main() -> None:
     cv2.setNumThreads(1)  # one process per core already
-    for t in json.load(sys.stdin):
-        _run_task(
-            _Task(
-                t["kind"],
-                t["split"],
-                t["subset"],
-                t["index"],
-                tuple(t["size"]),
-                t["seed"],
-                tuple((role, path) for role, path in t["paths"]),
-            )
+    job = json.load(sys.stdin)
+    tasks = [
+        _Task(
+            t["kind"], t["split"], t["subset"], t["index"], tuple(t["size"]), t["seed"], tuple(map(tuple, t["paths"]))
         )
+        for t in job["tasks"]
+    ]
+    _claim_and_run(tasks, job["claims"])
 
 
 def _run_parallel(tasks: list[_Task], workers: int) -> None:
-    """Run tasks on `workers` processes: this one plus workers - 1 subprocesses, interleaved shards."""
+    """Run tasks on `workers` processes: this one plus workers - 1 subprocesses."""
     procs = []
     package_parent = str(Path(__file__).resolve().parents[2])
-    try:
-        for w in range(1, workers):
-            shard = [t.__dict__ for t in tasks[w::workers]]
-            err = tempfile.TemporaryFile()
-            proc = subprocess.Popen(
-                [sys.executable, "-c", _BOOTSTRAP, package_parent], stdin=subprocess.PIPE, stderr=err
-            )
-            procs.append((proc, err))
-            proc.stdin.write(json.dumps(shard).encode())
-            proc.stdin.close()
-        threads = cv2.getNumThreads()
-        cv2.setNumThreads(1)
+    with tempfile.TemporaryDirectory(prefix="esnet-synthetic-claims-") as claims:
+        job = json.dumps({"claims": claims, "tasks": [t.__dict__ for t in tasks]}).encode()
         try:
-            for t in tasks[0::workers]:
-                _run_task(t)
+            for _ in range(workers - 1):
+                err = tempfile.TemporaryFile()
+                proc = subprocess.Popen(
+                    [sys.executable, "-c", _BOOTSTRAP, package_parent], stdin=subprocess.PIPE, stderr=err
+                )
+                procs.append((proc, err))
+                proc.stdin.write(job)
+                proc.stdin.close()
+            threads = cv2.getNumThreads()
+            cv2.setNumThreads(1)
+            try:
+                _claim_and_run(tasks, claims)
+            finally:
+                cv2.setNumThreads(threads)
+            for proc, err in procs:
+                if proc.wait() != 0:
+                    err.seek(0)
+                    msg = err.read().decode(errors="replace")[-4000:]
+                    raise RuntimeError(f"synthetic data worker failed (exit {proc.returncode}):\n{msg}")
         finally:
-            cv2.setNumThreads(threads)
-        for proc, err in procs:
-            if proc.wait() != 0:
-                err.seek(0)
-                msg = err.read().decode(errors="replace")[-4000:]
-                raise RuntimeError(f"synthetic data worker failed (exit {proc.returncode}):\n{msg}")
-    finally:
-        for proc, err in procs:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
-            err.close()
+            for proc, err in procs:
+                if proc.poll() is None:
+                    proc.kill()
+                    proc.wait()
+                err.close()
 
 
 def generate(
