@@ -31,6 +31,10 @@ __all__ = [
 
 PADDING_MODES = ("border", "zeros")
 
+# local_correlation uses the banded matmul of ``correlation`` from this many channels on; below it, plain broadcast
+# products (measured on this machine's CPU: the matmul wins 1.5-2x fwd+bwd at C >= 16, loses 2-3x at C = 3).
+_LOCAL_MATMUL_MIN_CHANNELS = 16
+
 
 def _check_feature_pair(left: Tensor, right: Tensor, name: str) -> None:
     if left.dim() != 4 or right.dim() != 4:
@@ -100,15 +104,12 @@ def _block_width(W: int, D: int) -> int:
     """Row block width for ``_BandCorrelation``.
 
     Work per row is about ``W * (Wb + D - 1)`` multiply-adds per channel: narrow blocks waste less on the halo of
-    ``D - 1`` columns, but matmuls narrower than ~24 columns run well below peak. Prefer a divisor of ``W`` (no
-    padding copy); a whole row when it is too short to be worth cutting.
+    ``D - 1`` columns, but matmuls narrower than about 16 columns run far below peak; 16 to 40 measured alike on
+    this machine's CPU, 24 slightly best. Prefer the least right padding of the row (a copy), then a width near 24.
     """
-    if W <= 48:
+    if W <= 32:
         return W
-    candidates = [wb for wb in range(16, 49) if W % wb == 0]
-    if candidates:
-        return min(candidates, key=lambda wb: abs(wb - 24))
-    return 24
+    return min(range(16, 49), key=lambda wb: (-(-W // wb) * wb, abs(wb - 24), wb))
 
 
 class _BandCorrelation(torch.autograd.Function):
@@ -170,17 +171,14 @@ class _BandCorrelation(torch.autograd.Function):
         _band_view(gprod, H, nb, Wb, K, D).copy_(torch.where(valid, g, g.new_zeros(())))
         grad_left = grad_right = None
         if ctx.needs_input_grad[0]:
-            glp = grad.new_empty(B, C, H, Wp)
+            # (n, C, Wb) = windows (n, C, K) @ gprod^T (n, K, Wb). torch's batched matmul path wants a contiguous
+            # result, so write blocks then move them to (C, n, Wb): a copy with Wb-long contiguous runs, cheap.
+            gblk = grad.new_empty(B, n, C, Wb)
             for b in range(B):
-                # (n, C, Wb) = windows (n, C, K) @ gprod^T (n, K, Wb), written straight into (C, H, Wp) layout.
-                out_view = glp[b].as_strided((n, C, Wb), (Wb, HWp, 1))
-                torch.bmm(_right_windows(rp[b], n, C, Wb, K, HWp), gprod[b].transpose(1, 2), out=out_view)
-            grad_left = glp[..., :W]
+                torch.bmm(_right_windows(rp[b], n, C, Wb, K, HWp), gprod[b].transpose(1, 2), out=gblk[b])
+            grad_left = gblk.transpose(1, 2).reshape(B, C, H, Wp)[..., :W]
         if ctx.needs_input_grad[1]:
-            gwin = grad.new_empty(B, n, C, K)
-            for b in range(B):
-                torch.bmm(_left_blocks(lp[b], n, Wb, HWp).transpose(1, 2), gprod[b], out=gwin[b])
-            grad_right = _fold_windows(gwin, H, nb, Wb, D)[..., :W]
+            grad_right = _right_gradient(lp, grad, H, W, D, Wb)
         return grad_left, grad_right, None, None
 
 
@@ -208,22 +206,32 @@ def _band_valid(nb: int, Wb: int, D: int, device: torch.device) -> Tensor:
     return x >= (D - 1 - e)
 
 
-def _fold_windows(gwin: Tensor, H: int, nb: int, Wb: int, D: int) -> Tensor:
-    """Sum window gradients ``(B, n, C, Wb + D - 1)`` back onto the right map ``(B, C, H, Wp)``.
+def _right_gradient(lp: Tensor, grad: Tensor, H: int, W: int, D: int, Wb: int) -> Tensor:
+    """``d loss / d right`` of ``correlation``: the same banded product seen from the right map.
 
-    Windows overlap by ``D - 1`` columns. Front-padding each one to whole blocks makes chunk ``t`` of window ``n``
-    land on block ``n - q + t``, so the fold is ``q + 1`` shifted adds (``q = ceil((D - 1) / Wb)``, 1 to 3 here).
-    Chunks that land before block 0 belong to the zero lead or to the masked ``x - d < 0`` products: dropped.
+    ``gr[c, j] = sum_d left[c, j + d] * g[d, j + d] / C``. Per block of ``Wb`` right pixels that is
+    ``(C, K) @ (K, Wb)``, with forward-looking left windows (flat layout, zero tail) and a band matrix that holds
+    ``g[d, j0 + jj + d]`` at ``(jj, jj + d)``; beyond the row's end it holds zeros. Computing it directly avoids
+    summing overlapping window gradients.
     """
-    B, n, C, K = gwin.shape
-    q = -(-(D - 1) // Wb)
-    chunks = F.pad(gwin, (q * Wb - (D - 1), 0)).view(B, n, C, q + 1, Wb)
-    acc = chunks[:, :, :, q].permute(0, 2, 1, 3).contiguous()  # (B, C, n, Wb): the window's own block
-    for t in range(q):
-        s = q - t
-        if s < n:
-            acc[:, :, : n - s] += chunks[:, s:, :, t].permute(0, 2, 1, 3)
-    return acc.view(B, C, H, nb * Wb)
+    B, C = lp.shape[:2]
+    Wp = lp.shape[-1]
+    nb = Wp // Wb
+    HWp, n, P, K = H * Wp, H * nb, D - 1, Wb + D - 1
+    lf = lp.new_empty(B, C * HWp + P)
+    lf[:, : C * HWp] = lp.reshape(B, -1)
+    lf[:, C * HWp :] = 0
+    # g as (B, H, x, d) with room for x up to Wp + D - 2; the skewed view below reads g[d, j0 + jj + d].
+    gx = grad.new_zeros(B, H, Wp + P, D)
+    torch.mul(grad.permute(0, 2, 3, 1), 1.0 / C, out=gx[:, :, :W])
+    skew = gx.as_strided((B, H, nb, Wb, D), (H * (Wp + P) * D, (Wp + P) * D, Wb * D, D, D + 1))
+    band = grad.new_zeros(B, n, Wb, K)
+    _band_view(band, H, nb, Wb, K, D).copy_(skew)
+    gblk = grad.new_empty(B, n, C, Wb)
+    for b in range(B):
+        windows = lf[b].as_strided((n, C, K), (Wb, HWp, 1))
+        torch.bmm(windows, band[b].transpose(1, 2), out=gblk[b])
+    return gblk.transpose(1, 2).reshape(B, C, H, Wp)[..., :W]
 
 
 def _check_count(value: int, name: str, minimum: int) -> None:
@@ -251,9 +259,14 @@ def local_correlation(left: Tensor, right: Tensor, radius: int = 2) -> Tensor:
     _check_count(radius, "radius", minimum=0)
     if radius == 0:
         return (left * right).mean(1, keepdim=True)
+    W = left.shape[-1]
+    if left.shape[1] < _LOCAL_MATMUL_MIN_CHANNELS:
+        # Few channels (images): a matmul over C this short is no faster than plain products, so broadcast over the
+        # 2R + 1 shifted views at once; the (B, 2R + 1, C, H, W) product is small for small C.
+        shifted = F.pad(right, (radius, radius)).unfold(3, W, 1).permute(0, 3, 1, 2, 4)  # view m: r(x + m - R)
+        return (left.unsqueeze(1) * shifted).mean(2).flip(1)  # m = R - d
     # With left shifted right by R and right zero-extended by R, channel k is the one-sided displacement k:
     # l'(x + R) . r'(x + R - k) = l(x) . r(x - (k - R)), and one-sided masking is exactly "x - d < 0".
-    W = left.shape[-1]
     vol = correlation(F.pad(left, (radius, 0)), F.pad(right, (0, radius)), 2 * radius + 1)
     return vol[..., radius : radius + W]
 

@@ -144,11 +144,25 @@ def test_correlation_float32_matches_loop_values_and_gradients():
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
 
 
-@pytest.mark.parametrize("B,C,H,W,D", [(2, 2, 2, 7, 4), (1, 2, 2, 53, 5), (1, 1, 1, 4, 6)])
+# One block per row; two blocks of 27 over a row padded to 54; D > W.
+@pytest.mark.parametrize("B,C,H,W,D", [(2, 2, 2, 7, 4), (1, 1, 1, 53, 5), (1, 1, 1, 4, 6)])
 def test_correlation_gradcheck(B, C, H, W, D):
     left = rand(B, C, H, W, seed=7).requires_grad_()
     right = rand(B, C, H, W, seed=8).requires_grad_()
-    assert torch.autograd.gradcheck(lambda a, b: correlation(a, b, D), (left, right))
+    # fast_mode checks random projections of the Jacobian: full Jacobians of the bigger cases take seconds.
+    assert torch.autograd.gradcheck(lambda a, b: correlation(a, b, D), (left, right), fast_mode=W > 16)
+
+
+@pytest.mark.parametrize("W,D,block", [(10, 4, 3), (10, 4, 2), (9, 5, 4), (12, 1, 5)])
+def test_correlation_row_blocking_values_and_gradcheck(W, D, block):
+    # The public op only cuts rows wider than 32 px; force narrow blocks (halo over 1-2 previous blocks, a padded
+    # last block, a single displacement) on tiny maps so that the full Jacobian check stays cheap.
+    from esnet.ops import _BandCorrelation
+
+    left = rand(2, 3, 2, W, seed=35).requires_grad_()
+    right = rand(2, 3, 2, W, seed=36).requires_grad_()
+    torch.testing.assert_close(_BandCorrelation.apply(left, right, D, block), ref_correlation(left, right, range(D)))
+    assert torch.autograd.gradcheck(lambda a, b: _BandCorrelation.apply(a, b, D, block), (left, right))
 
 
 def test_correlation_accepts_non_contiguous_inputs():
@@ -172,7 +186,11 @@ def test_correlation_rejects_bad_input(fn):
 # ---------------------------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("B,C,H,W,R", [(2, 3, 3, 9, 2), (1, 2, 2, 3, 2), (1, 4, 2, 61, 3), (2, 2, 2, 5, 0)])
+# C < 16 takes the broadcast path, C >= 16 the banded-matmul path of ``correlation``.
+LOCAL_CASES = [(2, 3, 3, 9, 2), (1, 2, 2, 3, 2), (1, 17, 2, 61, 3), (2, 16, 3, 5, 2), (1, 16, 2, 2, 2), (2, 2, 2, 5, 0)]
+
+
+@pytest.mark.parametrize("B,C,H,W,R", LOCAL_CASES)
 def test_local_correlation_matches_reference(B, C, H, W, R):
     left, right = rand(B, C, H, W, seed=11), rand(B, C, H, W, seed=12)
     out = local_correlation(left, right, R)
@@ -180,9 +198,10 @@ def test_local_correlation_matches_reference(B, C, H, W, R):
     torch.testing.assert_close(out, ref_correlation(left, right, range(-R, R + 1)), rtol=1e-12, atol=1e-12)
 
 
-def test_local_correlation_channel_order_and_zero_borders():
-    left = torch.ones(1, 2, 2, 8)
-    right = torch.full((1, 2, 2, 8), 3.0)
+@pytest.mark.parametrize("C", [2, 16])
+def test_local_correlation_channel_order_and_zero_borders(C):
+    left = torch.ones(1, C, 2, 8)
+    right = torch.full((1, C, 2, 8), 3.0)
     out = local_correlation(left, right, 2)
     # Channel k is d = k - 2: d > 0 looks left (zero in the first d columns), d < 0 looks right.
     for k, d in enumerate(range(-2, 3)):
@@ -192,18 +211,20 @@ def test_local_correlation_channel_order_and_zero_borders():
         assert torch.all(out[0, k][:, ~inside] == 0.0), d
 
 
-def test_local_correlation_peaks_at_the_residual_shift():
-    base = F.normalize(rand(1, 16, 3, 40, dtype=torch.float32, seed=13), dim=1)
+@pytest.mark.parametrize("C", [3, 32])
+def test_local_correlation_peaks_at_the_residual_shift(C):
+    base = F.normalize(rand(1, C, 3, 40, dtype=torch.float32, seed=13), dim=1)
     left, right = base[..., 1:-2], base[..., 2:-1]  # right(x) = left(x + 1): d = +1 is channel 3
     assert torch.all(local_correlation(left, right, 2)[..., 2:-2].argmax(1) == 3)
     left, right = base[..., 2:-1], base[..., 1:-2]  # right(x) = left(x - 1): d = -1 is channel 1
     assert torch.all(local_correlation(left, right, 2)[..., 2:-2].argmax(1) == 1)
 
 
-def test_local_correlation_gradcheck():
-    left = rand(2, 2, 2, 6, seed=14).requires_grad_()
-    right = rand(2, 2, 2, 6, seed=15).requires_grad_()
-    assert torch.autograd.gradcheck(lambda a, b: local_correlation(a, b, 2), (left, right))
+@pytest.mark.parametrize("C", [2, 16])
+def test_local_correlation_gradcheck(C):
+    left = rand(1, C, 2, 6, seed=14).requires_grad_()
+    right = rand(1, C, 2, 6, seed=15).requires_grad_()
+    assert torch.autograd.gradcheck(lambda a, b: local_correlation(a, b, 2), (left, right), fast_mode=C > 8)
 
 
 def test_local_correlation_rejects_bad_input():
