@@ -410,11 +410,14 @@ def _pyramid(rng: np.random.Generator, h: int, w: int, amps: tuple[float, ...], 
     acc = None
     for lev in range(len(amps), 0, -1):
         hh, ww = sizes[lev]
-        # One pyrUp of white noise leaves std ~0.5 whatever follows, hence the factor 2.
-        n = _white(rng, (hh, ww, ch), 2.0 * amps[lev - 1])
-        acc = n if acc is None else acc + n
+        if amps[lev - 1] > 0:
+            # One pyrUp of white noise leaves std ~0.5 whatever follows, hence the factor 2.
+            n = _white(rng, (hh, ww, ch), 2.0 * amps[lev - 1])
+            acc = n if acc is None else acc + n
+        elif acc is None:
+            continue
         acc = cv2.pyrUp(acc, dstsize=(sizes[lev - 1][1], sizes[lev - 1][0])).reshape(sizes[lev - 1] + (ch,))
-    return acc
+    return np.zeros((h, w, ch), _F32) if acc is None else acc
 
 
 def _field(rng: np.random.Generator, h: int, w: int, cell: float, ch: int = 1) -> np.ndarray:
@@ -594,6 +597,12 @@ def _sky_painter(rng, u, v):
     return _affine3(cv2.merge([np.ascontiguousarray(grad, _F32), clouds, np.zeros_like(clouds)]), M)
 
 
+def _far_painter(rng, u, v):
+    """Distant trees and buildings: natural greys, greens and browns."""
+    base = np.array([rng.uniform(60, 160), rng.uniform(70, 165), rng.uniform(50, 150)], _F32)
+    return _noise_texture(rng, u, v, base=base, amp=rng.uniform(8, 18), levels=5, chroma=0.25)
+
+
 @dataclass
 class _Road:
     """Road-scene geometry shared by the painters: horizon row, vanishing column, disparity slope k."""
@@ -613,23 +622,39 @@ def _ground_painter(road: _Road) -> Painter:
         tex = _noise_texture(
             rng, u, v, base=asphalt, amp=rng.uniform(4, 8), levels=5, chroma=0.15, tilt=rng.uniform(-0.45, -0.2)
         )
-        dv = np.maximum(v - road.y_h, _F32(1e-3))
-        px_per_m = dv / _F32(road.cam_h)
-        X = (u - _F32(road.x_vp)) / px_per_m  # lateral metres on the road
+        # Per row: metres to pixels, and the depth of the road there.
+        rows = v[:, 0].astype(np.float64)
+        dv = np.maximum(rows - road.y_h, 1e-3)
+        px_per_m = dv / road.cam_h
+        depth = road.f * road.cam_h / dv
         half = rng.uniform(5.5, 9.0)
-        # Verge (grass, gravel or pavement) beyond the kerbs: same plane, different texture.
+        # Verge (grass, gravel or pavement) beyond the kerbs at +-half m: same plane, different texture.
         verge = np.array([rng.uniform(60, 150), rng.uniform(80, 150), rng.uniform(50, 120)], _F32)
-        _paste(tex, _noise_texture(rng, u, v, base=verge, amp=rng.uniform(8, 16)), np.abs(X) > half)
+        kerb_l = (road.x_vp - half * px_per_m).astype(_F32)[:, None]
+        kerb_r = (road.x_vp + half * px_per_m).astype(_F32)[:, None]
+        _paste(tex, _noise_texture(rng, u, v, base=verge, amp=rng.uniform(8, 16)), (u < kerb_l) | (u > kerb_r))
         # Lane paint 0.15 m wide: solid edge lines at +-(half - 0.3) m, dashed lines every 3.5 m between them
-        # (3 m of paint every 9 m of depth); coverage ramps over one pixel (anti-aliased).
+        # (3 m of paint every 9 m of depth). Lines are straight in the image; each row's coverage is computed
+        # only in a small window around each line and ramps over one pixel (anti-aliased).
         offset = rng.uniform(-1.75, 1.75)
-        dist_edge = np.abs(np.abs(X) - _F32(half - 0.3))
-        dist_lane = np.abs((X - _F32(offset - 1.75)) % _F32(3.5) - _F32(1.75))
-        depth = _F32(road.f * road.cam_h) / dv
-        dash = ((depth / _F32(9.0) + _F32(rng.random())) % 1.0 < 0.34) & (np.abs(X) < half - 1.0)
-        dist = np.minimum(dist_edge, np.where(dash, dist_lane, _F32(np.inf)))
-        cover = np.clip((_F32(0.075) - dist) * px_per_m + _F32(0.5), 0, 1)
-        cover *= np.clip((v - _F32(road.y_h + 2)) / _F32(6), 0, 1)  # no paint where it would alias
+        dash = ((depth / 9.0 + rng.random()) % 1.0) < 0.34
+        lines = [(-(half - 0.3), None), (half - 0.3, None)]
+        lines += [(x, dash) for x in offset + 3.5 * np.arange(-6, 7) if abs(x) < half - 1.0]
+        fade = np.clip((rows - road.y_h - 2) / 6, 0, 1)  # no paint where it would alias near the horizon
+        hw = 0.075 * px_per_m  # half width, px
+        k = int(np.ceil(2 * hw.max() + 4))
+        u_first = float(u[0, 0])
+        h, w = tex.shape[:2]
+        cover = np.zeros((h, w), _F32)
+        for x_line, dashed in lines:
+            centre = road.x_vp + x_line * px_per_m - u_first  # texture column of the line centre, per row
+            cols = np.floor(centre - hw - 1.5).astype(int)[:, None] + np.arange(k)[None, :]
+            cov = np.clip(hw[:, None] - np.abs(cols - centre[:, None]) + 0.5, 0, 1) * fade[:, None]
+            if dashed is not None:
+                cov *= dashed[:, None]
+            inside = (cols >= 0) & (cols < w) & (cov > 0)
+            rr = np.broadcast_to(np.arange(h)[:, None], cols.shape)
+            np.maximum.at(cover, (rr[inside], cols[inside]), cov[inside].astype(_F32))
         white = _F32(rng.uniform(190, 235))
         tex += (white - tex) * _c3(cover)
         return tex
@@ -700,7 +725,7 @@ def _road_scene(rng: np.random.Generator, W: int, H: int, sky_disp: float = 0.0)
         _Surface(
             (0.0, 0.0, d_far),
             _Profile(np.array(xs), np.array(tops), base),
-            lambda rng, u, v: _noise_texture(rng, u, v, amp=rng.uniform(8, 18), levels=5),
+            _far_painter,
             lidar=False,
             role="far",
         )
