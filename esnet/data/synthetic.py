@@ -1166,7 +1166,7 @@ def generate(
     if workers is None:
         cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
         workers = min(cores, len(tasks)) if len(tasks) * W * H > 20 * 256 * 256 else 1
-    if workers > 1:
+    if workers > 1 and sys.executable:  # no interpreter to start (embedded Python): run serially
         _run_parallel(tasks, workers)
     else:
         for task in tasks:
