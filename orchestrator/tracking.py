@@ -387,7 +387,7 @@ class Tracker:
         self._configure_http()
 
         self._send_lock = threading.RLock()  # network sends and spool appends, in order
-        self._buf_lock = threading.Lock()  # the metric buffer and per-run step bookkeeping; never held over I/O
+        self._buf_lock = threading.RLock()  # the metric buffer and per-run step bookkeeping; never held over I/O
         self._replay_mutex = threading.Lock()
         self._buffer: list[tuple[str, str, float, int, int]] = []  # (run id, key, value, timestamp ms, step)
         self._logged_max: dict[str, dict[str, int]] = {}  # canonical run id -> key -> highest step accepted
@@ -575,7 +575,8 @@ class Tracker:
         try:
             self._stop.set()
             self._wake.set()
-            self._worker.join(timeout=2 * self.timeout_s * (self.retries + 1) + 2)
+            # A worker stuck on a hung server is a daemon and its replay is idempotent: don't wait for it long.
+            self._worker.join(timeout=self.timeout_s + 1)
             self.flush()
         except Exception as exc:  # noqa: BLE001
             self._internal_error(exc)
@@ -673,6 +674,8 @@ class Tracker:
         os.environ["MLFLOW_HTTP_REQUEST_TIMEOUT"] = str(max(1, math.ceil(self.timeout_s)))  # an int in MLflow
         os.environ["MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR"] = "0"
         os.environ["MLFLOW_HTTP_REQUEST_BACKOFF_JITTER"] = "0"
+        # MLflow prints two "View run ... at" lines per ended run on stdout; the CLI's stdout is its own.
+        os.environ.setdefault("MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT", "true")
 
     def _client(self):
         if self._client_obj is None:
@@ -730,12 +733,16 @@ class Tracker:
             return run_id
         real = self._map.get(run_id)
         if real is None:
-            self._map.update(self._spool.mapping(self.uri))
+            # Another process (or `orchestrate sync`) may have replayed it since: re-read the map if it grew.
+            for local, other in self._spool.mapping(self.uri).items():
+                if local not in self._map:
+                    self._learn_mapping(local, other)
             real = self._map.get(run_id)
         return real
 
     def _canonical(self, run_id: str) -> str:
-        return self._map.get(run_id, run_id)
+        """The key of a run's bookkeeping: its real id once known, else the placeholder."""
+        return self._resolve(run_id) or run_id
 
     def _learn_mapping(self, local: str, real: str) -> None:
         self._map[local] = real
@@ -884,6 +891,16 @@ class Tracker:
             raise _Unresolved(f"run {run_id} was never created")
         return real
 
+    def _parent_tag(self, record: dict) -> dict[str, str]:
+        parent = record.get("parent")
+        if not parent:
+            return {}
+        real = self._resolve(parent)
+        if real is None:  # its creation was dropped: keep the child, without the link
+            self._warn_once(f"parent:{parent}", f"tracking: parent run {parent} was never created; run left unlinked")
+            return {}
+        return {PARENT_TAG: real}
+
     def _log_batch(self, run_id: str, params: dict | None = None, tags: dict | None = None) -> None:
         from mlflow.entities import Param, RunTag
 
@@ -912,8 +929,7 @@ class Tracker:
             else:
                 tags = dict(record.get("tags") or {})
                 tags[LOCAL_ID_TAG] = local
-                if record.get("parent"):
-                    tags[PARENT_TAG] = self._real(record["parent"])
+                tags.update(self._parent_tag(record))
                 run = client.create_run(
                     exp_id, start_time=record.get("start_time"), tags=tags, run_name=record.get("run_name")
                 )
@@ -946,8 +962,7 @@ class Tracker:
         if op == "resume":
             client.update_run(real, status="RUNNING")
             tags = dict(record.get("tags") or {})
-            if record.get("parent"):
-                tags[PARENT_TAG] = self._real(record["parent"])  # the pipeline run that continues the stage
+            tags.update(self._parent_tag(record))  # the pipeline run that continues the stage
             self._log_batch(real, params=record.get("params"), tags=tags)
             return True
         if op == "params":
@@ -1012,6 +1027,7 @@ class Tracker:
                         cursor = end
                     with self._send_lock:
                         if self._spool.truncate_if_consumed(cursor):
+                            self._poison.clear()  # offsets start again at 0
                             if self._outage and report.ops_replayed:
                                 self._warn(f"tracking: reconnected to {self.uri}; {report}")
                             self._online = True
@@ -1023,6 +1039,10 @@ class Tracker:
     def _poisoned(self, offset: int, exc: BaseException) -> bool:
         """True when a record keeps failing although the server answers: drop it rather than block the spool."""
         if _error_code(exc) == "TEMPORARILY_UNAVAILABLE" or not self._reachable():
+            return False
+        try:
+            self._client().search_experiments(max_results=1)  # the store works, so the record itself is at fault
+        except Exception:  # noqa: BLE001
             return False
         self._poison[offset] = self._poison.get(offset, 0) + 1
         return self._poison[offset] >= _POISON_STRIKES

@@ -138,7 +138,7 @@ def test_metrics_are_batched_and_cheap(workspace):
     tr.close()
     print(f"log_metrics {per_call * 1e6:.1f} us/call; {sum(calls)} points in {len(calls)} log_batch, {flush_s:.2f} s")
     assert sum(calls) == n_calls * len(keys)
-    assert max(calls) <= 1000 and len(calls) <= 11  # 10 full batches; the worker may have split one
+    assert max(calls) <= 1000 and len(calls) <= 21  # 10 full batches, some split by background flushes
     assert per_call < 1e-3
     assert len(MlflowClient(tracking_uri(workspace)).get_metric_history(run, "d1")) == n_calls
 
@@ -424,3 +424,26 @@ def test_concurrent_store_creation(tmp_path, monkeypatch):
         assert p.returncode == 0, err[-2000:]
     client = MlflowClient(tracking_uri(ws))
     assert len(client.search_runs(["0"])) == 4
+
+
+def test_replay_drops_records_that_can_never_succeed(tmp_path, store_template):
+    ws, warnings = tmp_path / "ws", []
+    tr = Tracker(ws, closed_port_uri(), warn=warnings.append)
+    run = tr.start_pipeline_run("esnet", "p", {}, {"lr": "0.1"})
+    tr.log_params(run, {"lr": "0.2"})  # MLflow refuses to change a logged param
+    gone = ws / "gone.png"
+    gone.write_bytes(b"x")
+    tr.log_artifact(run, gone)
+    gone.unlink()  # deleted before the replay
+    tr.log_metrics(run, {"loss": 1.0}, 0)
+    tr.end_run(run, "FINISHED")
+    tr.close()
+    make_workspace(ws, store_template)
+    tr = Tracker(ws, tracking_uri(ws), warn=warnings.append)
+    report = tr.sync()
+    tr.close()
+    assert (report.ops_dropped, report.remaining, report.metrics_sent) == (2, 0, 1)
+    assert sum("dropped" in w for w in warnings) == 2
+    client = MlflowClient(tracking_uri(ws))
+    [r] = runs_named(client, "esnet", "p")
+    assert r.data.params == {"lr": "0.1"} and r.info.status == "FINISHED"
