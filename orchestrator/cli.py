@@ -82,6 +82,10 @@ def main() -> None:
     Typical use: `orchestrate plan pipelines/sf_ds_k.yaml`, `orchestrate run pipelines/sf_ds_k.yaml`, then
     `orchestrate compare pipelines/*.yaml` or `orchestrate ui`.
     """
+    import logging
+
+    for name in ("mlflow", "alembic"):  # their INFO lines (store migrations) are noise on a terminal
+        logging.getLogger(name).setLevel(logging.WARNING)
 
 
 @main.command()
@@ -106,15 +110,14 @@ def run(pipelines, workspace, overrides, seeds, wait, nproc):
     root = workspace_path(workspace)
     for spec in specs:  # real data must be readable before anything is created
         plan(spec, None, Datasets(None), strict_data=True)
-    from .tracking import Tracker
-
     ws = Workspace(root).create()
-    tracker = Tracker(ws.root)
-    runner = Runner(ws, tracker, ["orchestrate", *sys.argv[1:]], wait=wait, nproc=nproc)
-    try:
-        runner.run(specs)
-    finally:
-        tracker.close()
+
+    def make_tracker():
+        from .tracking import Tracker
+
+        return Tracker(ws.root)
+
+    Runner(ws, make_tracker, ["orchestrate", *sys.argv[1:]], wait=wait, nproc=nproc).run(specs)
     click.echo(f"done; compare with: orchestrate compare {' '.join(pipelines)}" + _ws_flag(workspace))
 
 
@@ -145,6 +148,7 @@ def plan_cmd(pipelines, workspace, overrides, seeds):
         click.echo(_table(rows, indent="  "))
 
 
+_STATUS_METRICS = ("epe", "d1_all", "mask_auc", "val_epe", "val_d1_all", "bench_ms", "steps")
 _ACTIONS = {"done": "skip (done)", "reuse": "reuse", "resume": "resume", "run": "run", "unknown": "run"}
 
 
@@ -176,7 +180,8 @@ def status(pipelines, workspace, overrides, seeds, as_json):
         return
     table = [["pipeline", "seed", "stage", "state", "key", "run id", "metrics"]]
     for r in rows:
-        metrics = ", ".join(f"{k}={v:.4g}" for k, v in sorted(r["metrics"].items())[:4])
+        shown = [k for k in _STATUS_METRICS if k in r["metrics"]]
+        metrics = ", ".join(f"{k}={r['metrics'][k]:.4g}" for k in shown)
         table.append([r["pipeline"], r["seed"], r["stage"], r["state"], r["key"] or "?", r["run_id"] or "-", metrics])
     click.echo(_table(table) if rows else "nothing has run in this workspace yet")
 
@@ -307,3 +312,7 @@ def check(kind, root, split):
         for line in bad:
             click.echo(f"bad: {line}", err=True)
         sys.exit(EXIT_BAD_INPUT)
+
+
+if __name__ == "__main__":
+    main()

@@ -9,6 +9,14 @@ import statistics
 
 from .store import Workspace, workspace_path
 
+# Default columns: the headline numbers of each evaluate stage (others with --metric, e.g. eval/bad1).
+HEADLINE = ("epe", "d1_all", "d1_bg", "d1_fg", "bad3", "mask_auc", "mask_iou")
+
+
+def _headline_order(name: str) -> tuple[int, str]:
+    prefix, _, metric = name.rpartition("/")
+    return (HEADLINE.index(metric) if metric in HEADLINE else len(HEADLINE), prefix)
+
 
 def rows_for(pipelines, workspace) -> tuple[list[dict], list[str]]:
     from .spec import load_pipeline
@@ -23,13 +31,13 @@ def rows_for(pipelines, workspace) -> tuple[list[dict], list[str]]:
             for k, v in r.get("metrics", {}).items():
                 values.setdefault(k, []).append(float(v))
         for k in values:
-            if k not in metric_names and k not in ("compute_s", "saved_by_reuse_s"):
+            if k not in metric_names and k.rpartition("/")[2] in HEADLINE:
                 metric_names.append(k)
         rows.append({
             "schedule": spec.schedule, "pipeline": spec.name, "model": spec.model.arch,
             "seeds": sorted(r["seed"] for r in records), "values": values,
         })  # fmt: skip
-    return rows, metric_names
+    return rows, sorted(metric_names, key=_headline_order)
 
 
 def _mean_std(values: list[float]) -> tuple[float | None, float | None]:

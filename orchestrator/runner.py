@@ -97,18 +97,30 @@ def plan(spec: PipelineSpec, workspace: Workspace | None, datasets: Datasets, st
 @dataclass
 class Runner:
     workspace: Workspace
-    tracker: object
+    make_tracker: Callable[[], object]  # created on first need: an up-to-date run never imports mlflow
     command: list[str]  # the command line to print when asking the user to continue
     wait: bool = False
     nproc: int = 1
     stop: StopFlag = field(default_factory=StopFlag)
     out: Callable[[str], None] = print
 
+    _tracker: object | None = None
+
+    @property
+    def tracker(self):
+        if self._tracker is None:
+            self._tracker = self.make_tracker()
+        return self._tracker
+
     def run(self, specs: Iterable[PipelineSpec]) -> list[dict]:
         summaries = []
-        with _signals(self.stop):
-            for spec in specs:
-                summaries.append(self.run_pipeline(spec))
+        try:
+            with _signals(self.stop):
+                for spec in specs:
+                    summaries.append(self.run_pipeline(spec))
+        finally:
+            if self._tracker is not None:
+                self._tracker.close()
         return summaries
 
     def continue_hint(self) -> str:
@@ -144,7 +156,7 @@ class Runner:
                     "pipeline_file": str(spec.path),
                 },  # fmt: skip
                 params=_flatten("", {k: v for k, v in spec.resolved.items() if k != "stages"}, {}),
-                resume_run_id=resume_parent,
+                **({"resume_run_id": resume_parent} if resume_parent else {}),
             )
             if resume_parent is None:
                 import yaml

@@ -1,5 +1,5 @@
 # DS+K: DrivingStereo (4 rounds), then KITTI fine-tuning.
-extends: base.yaml
+extends: base/paper.yaml
 name: esnet_ds_k
 stages:
   ds: {kind: train, data: "ds:train", val: "ds:test", preset: drivingstereo, crop: [256, 768], batch_size: 16}

@@ -1,5 +1,5 @@
 # DS+SF+K: shares its DrivingStereo stage with ds_k.yaml (same key: computed once).
-extends: base.yaml
+extends: base/paper.yaml
 name: esnet_ds_sf_k
 stages:
   ds: {kind: train, data: "ds:train", val: "ds:test", preset: drivingstereo, crop: [256, 768], batch_size: 16}

@@ -1,6 +1,6 @@
 # SF*+SF+DS+K, the paper's best schedule: unsupervised photometric pre-training on Scene Flow (30 epochs), then
 # Scene Flow, DrivingStereo and KITTI supervised training.
-extends: base.yaml
+extends: base/paper.yaml
 name: esnet_sf_ds_k
 stages:
   sf_pre: {kind: pretrain, data: "sf:train", epochs: 30, crop: [384, 768], batch_size: 16}

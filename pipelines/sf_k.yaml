@@ -1,5 +1,5 @@
 # SF+K: Scene Flow (4 rounds), then KITTI fine-tuning; validated on the authors' 20-image KITTI split.
-extends: base.yaml
+extends: base/paper.yaml
 name: esnet_sf_k
 stages:
   sf: {kind: train, data: "sf:train", val: "sf:test", preset: sceneflow, crop: [384, 768], batch_size: 16}

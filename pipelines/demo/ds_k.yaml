@@ -1,4 +1,4 @@
-extends: base.yaml
+extends: ../base/demo.yaml
 name: demo_ds_k
 stages:
   ds: {kind: train, data: "ds:train", val: "ds:test", preset: drivingstereo, iterations_per_round: 50, batch_size: 4, crop: [128, 256]}

@@ -1,5 +1,5 @@
 # Its `ds` stage has the same key as demo/ds_k.yaml's: run after it, the stage is reused.
-extends: base.yaml
+extends: ../base/demo.yaml
 name: demo_ds_sf_k
 stages:
   ds: {kind: train, data: "ds:train", val: "ds:test", preset: drivingstereo, iterations_per_round: 50, batch_size: 4, crop: [128, 256]}

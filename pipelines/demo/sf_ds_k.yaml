@@ -1,5 +1,5 @@
 # The paper's best schedule, SF*+SF+DS+K: unsupervised pre-training on Scene Flow first.
-extends: base.yaml
+extends: ../base/demo.yaml
 name: demo_sf_ds_k
 stages:
   sf_pre: {kind: pretrain, data: "sf:train", val: "sf:test", iterations: 150, batch_size: 4, crop: [128, 256]}

@@ -1,4 +1,4 @@
-extends: base.yaml
+extends: ../base/demo.yaml
 name: demo_sf_k
 stages:
   sf: {kind: train, data: "sf:train", val: "sf:test", preset: sceneflow, iterations_per_round: 50, batch_size: 4, crop: [128, 256]}

@@ -1,5 +1,5 @@
 # Shares its `sf` stage with sf_k.yaml: run after it, that stage is reused, not retrained.
-extends: base.yaml
+extends: ../base/smoke.yaml
 name: smoke_sf_ds_k
 stages:
   sf: {kind: train, data: "sf:train", val: "sf:test", batch_size: 2, crop: [64, 128],

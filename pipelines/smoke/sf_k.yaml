@@ -1,4 +1,4 @@
-extends: base.yaml
+extends: ../base/smoke.yaml
 name: smoke_sf_k
 stages:
   sf: {kind: train, data: "sf:train", val: "sf:test", batch_size: 2, crop: [64, 128],

@@ -1,0 +1,190 @@
+"""End to end on the smoke pipelines through the real CLI: MLflow structure, reuse, up-to-date runs, kill -9
+and resume, bad pipeline files, plan without data."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from click.testing import CliRunner
+
+from orchestrator.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+SMOKE_SF_K = ROOT / "pipelines" / "smoke" / "sf_k.yaml"
+SMOKE_SF_DS_K = ROOT / "pipelines" / "smoke" / "sf_ds_k.yaml"
+BAD = Path(__file__).parent / "data" / "bad"
+
+
+def env() -> dict:
+    e = {k: v for k, v in os.environ.items() if not k.startswith("MLFLOW_")}
+    e["PYTHONPATH"] = str(ROOT)
+    return e
+
+
+def orchestrate(*args, check=True, timeout=300) -> subprocess.CompletedProcess:
+    cmd = [sys.executable, "-m", "orchestrator.cli", *map(str, args)]
+    out = subprocess.run(cmd, env=env(), capture_output=True, text=True, timeout=timeout)
+    if check and out.returncode != 0:
+        raise AssertionError(f"{' '.join(cmd)} exited {out.returncode}:\n{out.stdout}\n{out.stderr}")
+    return out
+
+
+def client(ws: Path):
+    from mlflow.tracking import MlflowClient
+
+    return MlflowClient(tracking_uri=f"sqlite:///{ws / 'mlflow.db'}")
+
+
+def runs_of(ws: Path, experiment: str = "smoke"):
+    c = client(ws)
+    exp = c.get_experiment_by_name(experiment)
+    return c, c.search_runs([exp.experiment_id], max_results=1000)
+
+
+def final_weights(ws: Path, pipeline: str, stage: str) -> dict:
+    record = json.loads((ws / "pipelines" / pipeline / "seed-0.json").read_text())
+    key = record["keys"][stage]
+    return torch.load(ws / "stages" / key / "final.pt", weights_only=True)["state_dict"]
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    ws = tmp_path_factory.mktemp("ws")
+    first = orchestrate("run", SMOKE_SF_K, "--workspace", ws)
+    second = orchestrate("run", SMOKE_SF_DS_K, "--workspace", ws)
+    return ws, first, second
+
+
+@pytest.mark.slow
+def test_mlflow_holds_one_parent_per_pipeline_and_one_child_per_stage(smoke):
+    ws, _, _ = smoke
+    c, runs = runs_of(ws)
+    parents = [r for r in runs if "mlflow.parentRunId" not in r.data.tags]
+    assert sorted(r.data.tags["pipeline"] for r in parents) == ["smoke_sf_ds_k", "smoke_sf_k"]
+    by_pipeline = {r.data.tags["pipeline"]: r for r in parents}
+    p = by_pipeline["smoke_sf_ds_k"]
+    assert p.data.tags["schedule"] == "SF+DS+K" and p.data.tags["model"] == "esnet" and p.data.tags["seed"] == "0"
+    assert p.data.params["model.width"] == "0.0625"
+    assert "eval/epe" in p.data.metrics and "eval/d1_all" in p.data.metrics  # final evaluation copied up
+    children = [r for r in runs if r.data.tags.get("mlflow.parentRunId") == p.info.run_id]
+    assert sorted(r.data.tags["stage"] for r in children) == ["ds", "k", "k_val", "sf"]
+    assert all(r.info.status == "FINISHED" for r in runs)
+    trained = {r.data.tags["stage"]: r for r in children}
+    assert "checkpoint_sha256" in trained["k"].data.tags
+    artifacts = [a.path for a in c.list_artifacts(p.info.run_id)]
+    assert "pipeline.resolved.yaml" in artifacts
+    assert c.list_artifacts(trained["k_val"].info.run_id, "visualizations")
+
+
+@pytest.mark.slow
+def test_second_schedule_reuses_the_shared_stage_without_training(smoke):
+    ws, _, second = smoke
+    assert "sf: reused" in second.stdout
+    _, runs = runs_of(ws)
+    sf_runs = [r for r in runs if r.data.tags.get("stage") == "sf"]
+    original = [r for r in sf_runs if "reused_from" not in r.data.tags]
+    reused = [r for r in sf_runs if "reused_from" in r.data.tags]
+    assert len(original) == 1 and len(reused) == 1
+    assert reused[0].data.tags["reused_from"] == original[0].info.run_id
+    assert "train/loss" not in reused[0].data.metrics  # nothing was trained again
+    record = json.loads((ws / "pipelines" / "smoke_sf_ds_k" / "seed-0.json").read_text())
+    assert record["stages"]["sf"]["state"] == "reuse" and record["metrics"]["saved_by_reuse_s"] > 0
+
+
+@pytest.mark.slow
+def test_rerunning_a_finished_pipeline_is_fast_and_trains_nothing(smoke):
+    ws, _, _ = smoke
+    _, before = runs_of(ws)
+    start = time.perf_counter()
+    out = orchestrate("run", SMOKE_SF_K, "--workspace", ws)
+    elapsed = time.perf_counter() - start
+    assert "up to date" in out.stdout
+    assert elapsed < 3.0, f"took {elapsed:.1f} s"
+    _, after = runs_of(ws)
+    assert len(after) == len(before)
+
+
+@pytest.mark.slow
+def test_status_and_compare_read_the_workspace(smoke):
+    ws, _, _ = smoke
+    out = orchestrate("status", SMOKE_SF_K, SMOKE_SF_DS_K, "--workspace", ws, "--json")
+    rows = json.loads(out.stdout)
+    assert {(r["pipeline"], r["stage"]) for r in rows} >= {("smoke_sf_k", "sf"), ("smoke_sf_ds_k", "k_val")}
+    for r in rows:
+        assert set(r) >= {"pipeline", "stage", "key", "state", "checkpoint", "run_id", "metrics"}
+        assert r["state"] == "done" and r["run_id"]
+    csv_out = orchestrate("compare", SMOKE_SF_K, SMOKE_SF_DS_K, "--workspace", ws, "--format", "csv").stdout
+    header, *lines = csv_out.strip().splitlines()
+    assert "eval/epe" in header and len(lines) == 2
+    data = json.loads(orchestrate("compare", SMOKE_SF_K, SMOKE_SF_DS_K, "--workspace", ws, "--format", "json").stdout)
+    assert {d["schedule"] for d in data} == {"SF+K", "SF+DS+K"}
+    assert all(d["eval/epe"]["n"] == 1 for d in data)
+
+
+@pytest.mark.slow
+def test_kill_9_then_run_again_gives_the_same_weights_and_clean_mlflow(tmp_path, smoke):
+    ws_ref, _, _ = smoke
+    ws = tmp_path / "ws"
+    cmd = [sys.executable, "-m", "orchestrator.cli", "run", str(SMOKE_SF_K), "--workspace", str(ws)]
+    proc = subprocess.Popen(cmd, env=env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while not list((ws / "stages").glob("*/checkpoints/state-0000000004.ckpt")):
+        assert proc.poll() is None and time.time() < deadline, "the run ended before its first checkpoint"
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    out = orchestrate("run", SMOKE_SF_K, "--workspace", ws)
+    assert "sf: resuming" in out.stdout
+    for stage in ("sf", "k"):
+        a, b = final_weights(ws_ref, "smoke_sf_k", stage), final_weights(ws, "smoke_sf_k", stage)
+        assert all(torch.equal(a[k], b[k]) for k in a), f"{stage} weights differ after kill -9 + resume"
+    c, runs = runs_of(ws)
+    stages = [r.data.tags["stage"] for r in runs if "stage" in r.data.tags]
+    assert sorted(stages) == ["k", "k_val", "sf"]  # one run per stage: the resumed stage continued its run
+    assert len([r for r in runs if "stage" not in r.data.tags]) == 1  # and one parent
+    assert all(r.info.status == "FINISHED" for r in runs)
+    sf = next(r for r in runs if r.data.tags.get("stage") == "sf")
+    steps = [m.step for m in c.get_metric_history(sf.info.run_id, "train/loss")]
+    assert steps == sorted(set(steps)) and steps[-1] == 10
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in BAD.glob("*.yaml")))
+def test_bad_pipeline_files_exit_2_with_one_line_and_create_nothing(tmp_path, name):
+    ws = tmp_path / "ws"
+    result = CliRunner().invoke(main, ["run", str(BAD / name), "--workspace", str(ws)])
+    assert result.exit_code == 2, result.output
+    lines = [line for line in result.output.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: ") and str(BAD) in lines[0], result.output
+    assert "Traceback" not in result.output
+    assert not ws.exists()
+
+
+def test_missing_real_dataset_root_exits_2_and_creates_nothing(tmp_path):
+    ws = tmp_path / "ws"
+    result = CliRunner().invoke(
+        main,
+        ["run", str(ROOT / "pipelines" / "sf_k.yaml"), "--workspace", str(ws)],
+        env={"SCENEFLOW_ROOT": str(tmp_path)},
+    )
+    assert result.exit_code == 2, result.output
+    assert "sceneflow" in result.output and "expected" in result.output
+    assert not ws.exists()
+
+
+def test_plan_works_without_the_real_datasets(tmp_path):
+    result = CliRunner().invoke(
+        main, ["plan", str(ROOT / "pipelines" / "sf_ds_k.yaml"), "--workspace", str(tmp_path / "w")]
+    )
+    assert result.exit_code == 0, result.output
+    assert "SF*+SF+DS+K" in result.output
+    for stage in ("sf_pre", "sf", "ds", "k", "k_val"):
+        assert f"\n  {stage} " in result.output
+    assert not (tmp_path / "w").exists()
