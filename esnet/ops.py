@@ -112,121 +112,147 @@ def _block_width(W: int, D: int) -> int:
     return min(range(16, 49), key=lambda wb: (-(-W // wb) * wb, abs(wb - 24), wb))
 
 
-class _BandCorrelation(torch.autograd.Function):
-    """``correlation`` as banded matmuls with a hand-written backward (see ``correlation``).
+class _Geometry:
+    """Sizes of the row-blocked layout: ``nb`` blocks of ``Wb`` per row (row padded to ``Wp``), ``n = H * nb``
+    blocks per batch item, right windows of ``K = Wb + P`` columns, ``P = D - 1``; the first ``q`` windows of a map
+    reach before its first pixel."""
 
-    Layout: per batch item the right map is stored flat per channel, ``(C, H * Wp)`` after ``P = D - 1`` leading
-    zeros, so the window of row block ``n`` (row ``h``, block ``k``) starts at flat index ``n * Wb`` for every
-    ``n``: one uniform stride, hence one strided ``bmm`` per batch item and no window copies. Windows at the start of a
-    row read the previous row's tail (or the zero lead); those products are exactly the ``x - d < 0`` entries, which
-    are masked to zero.
+    def __init__(self, B: int, C: int, H: int, W: int, D: int, Wb: int) -> None:
+        self.B, self.C, self.H, self.W, self.D, self.Wb = B, C, H, W, D, Wb
+        self.nb = -(-W // Wb)
+        self.Wp = self.nb * Wb
+        self.HWp = H * self.Wp
+        self.n = H * self.nb
+        self.P = D - 1
+        self.K = Wb + self.P
+        self.q = -(-self.P // Wb)
+
+
+class _RightWindows:
+    """The ``(n, C, K)`` right windows of each batch item, as strided views (no copy of the right map).
+
+    Per channel the map is read flat, ``(H * Wp)``, so the window of block ``n`` (row ``h``, block ``k``) starts at
+    flat index ``n * Wb - P`` for every ``n``: one uniform stride, hence one strided ``bmm`` per batch item. Windows
+    at a row start read the previous row's (or channel's) tail; those products are exactly the ``x - d < 0``
+    entries, masked to zero later. Only the first ``q`` windows would start before the map's storage: they come
+    from a small zero-led copy of the map's first ``q`` blocks. A row that needs right padding gets one padded,
+    zero-led copy of the whole map instead.
     """
+
+    def __init__(self, g: _Geometry, src: Tensor, head: Tensor | None) -> None:
+        self.g, self.src, self.head = g, src, head
+
+    @classmethod
+    def build(cls, right: Tensor, g: _Geometry) -> _RightWindows:
+        B, C, H, W = right.shape
+        if g.Wp == W:
+            head = right.new_zeros(B, C, g.P + g.q * g.Wb)
+            head[..., g.P :] = right.view(B, C, g.HWp)[..., : g.q * g.Wb]
+            return cls(g, right, head)
+        src = right.new_empty(B, C * g.HWp + g.P)
+        src[:, : g.P] = 0
+        img = src[:, g.P :].view(B, C, H, g.Wp)
+        img[..., :W] = right
+        img[..., W:] = 0
+        return cls(g, src, None)
+
+    def parts(self, b: int) -> list[tuple[int, int, Tensor]]:
+        """``(first block, end block, windows)`` pieces covering blocks ``0 .. n - 1`` of batch item ``b``."""
+        g, src = self.g, self.src[b]
+        if self.head is None:
+            return [(0, g.n, src.as_strided((g.n, g.C, g.K), (g.Wb, g.HWp, 1)))]
+        head = self.head[b].as_strided((g.q, g.C, g.K), (g.Wb, g.P + g.q * g.Wb, 1))
+        offset = src.storage_offset() + g.q * g.Wb - g.P
+        main = src.as_strided((g.n - g.q, g.C, g.K), (g.Wb, g.HWp, 1), offset)
+        return [(0, g.q, head), (g.q, g.n, main)]
+
+
+class _BandCorrelation(torch.autograd.Function):
+    """``correlation`` as banded matmuls with a hand-written backward (see ``correlation`` and ``_RightWindows``)."""
 
     @staticmethod
     def forward(ctx, left: Tensor, right: Tensor, D: int, Wb: int) -> Tensor:  # type: ignore[override]
-        B, C, H, W = left.shape
-        nb = -(-W // Wb)
-        Wp = nb * Wb
-        HWp = H * Wp
-        n = H * nb
-        P = D - 1
-        K = Wb + P
-        lp = F.pad(left, (0, Wp - W)) if Wp != W else left
-        rp = left.new_empty(B, C * HWp + P)
-        rp[:, :P] = 0
-        rp_img = rp[:, P:].view(B, C, H, Wp)
-        rp_img[..., :W] = right
-        if Wp != W:
-            rp_img[..., W:] = 0
-        prod = left.new_empty(B, n, Wb, K)
-        for b in range(B):
-            torch.bmm(_left_blocks(lp[b], n, Wb, HWp), _right_windows(rp[b], n, C, Wb, K, HWp), out=prod[b])
-        valid = _band_valid(nb, Wb, D, left.device)
-        out_rev = left.new_empty(B, D, H, nb, Wb)
+        g = _Geometry(*left.shape, D, Wb)
+        lp = F.pad(left, (0, g.Wp - g.W)) if g.Wp != g.W else left
+        windows = _RightWindows.build(right, g)
+        prod = left.new_empty(g.B, g.n, g.Wb, g.K)
+        for b in range(g.B):
+            blocks = _left_blocks(lp[b], g)
+            for lo, hi, win in windows.parts(b):
+                torch.bmm(blocks[lo:hi], win, out=prod[b, lo:hi])
+        valid = _band_valid(g, left.device)
+        out_rev = left.new_empty(g.B, D, g.H, g.nb, g.Wb)
         # Diagonal j = i + D-1-d of each (Wb, K) product is displacement d: stride K+1 along i, +1 along D-1-d.
-        torch.where(valid, _band_view(prod, H, nb, Wb, K, D), prod.new_zeros(()), out=out_rev.permute(0, 2, 3, 4, 1))
-        out = out_rev.view(B, D, H, Wp)[..., :W].flip(1)
-        out.mul_(1.0 / C)
-        ctx.save_for_backward(lp, rp)
-        ctx.dims = (B, C, H, W, D, Wb)
+        torch.where(valid, _band_view(prod, g), prod.new_zeros(()), out=out_rev.permute(0, 2, 3, 4, 1))
+        out = out_rev.view(g.B, D, g.H, g.Wp)[..., : g.W].flip(1)
+        out.mul_(1.0 / g.C)
+        ctx.save_for_backward(lp, windows.src, windows.head)
+        ctx.geometry = g
         return out
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad: Tensor):  # type: ignore[override]
-        lp, rp = ctx.saved_tensors
-        B, C, H, W, D, Wb = ctx.dims
-        nb = -(-W // Wb)
-        Wp = nb * Wb
-        HWp = H * Wp
-        n = H * nb
-        P = D - 1
-        K = Wb + P
-        g = grad.flip(1).mul_(1.0 / C)
-        if Wp != W:
-            g = F.pad(g, (0, Wp - W))
-        g = g.view(B, D, H, nb, Wb).permute(0, 2, 3, 4, 1)
-        valid = _band_valid(nb, Wb, D, grad.device)
-        gprod = grad.new_zeros(B, n, Wb, K)
-        _band_view(gprod, H, nb, Wb, K, D).copy_(torch.where(valid, g, g.new_zeros(())))
+        lp, src, head = ctx.saved_tensors
+        g = ctx.geometry
         grad_left = grad_right = None
         if ctx.needs_input_grad[0]:
+            windows = _RightWindows(g, src, head)
+            gd = grad.flip(1).mul_(1.0 / g.C)
+            if g.Wp != g.W:
+                gd = F.pad(gd, (0, g.Wp - g.W))
+            gd = gd.view(g.B, g.D, g.H, g.nb, g.Wb).permute(0, 2, 3, 4, 1)
+            gprod = grad.new_zeros(g.B, g.n, g.Wb, g.K)
+            _band_view(gprod, g).copy_(torch.where(_band_valid(g, grad.device), gd, gd.new_zeros(())))
             # (n, C, Wb) = windows (n, C, K) @ gprod^T (n, K, Wb). torch's batched matmul path wants a contiguous
             # result, so write blocks then move them to (C, n, Wb): a copy with Wb-long contiguous runs, cheap.
-            gblk = grad.new_empty(B, n, C, Wb)
-            for b in range(B):
-                torch.bmm(_right_windows(rp[b], n, C, Wb, K, HWp), gprod[b].transpose(1, 2), out=gblk[b])
-            grad_left = gblk.transpose(1, 2).reshape(B, C, H, Wp)[..., :W]
+            gblk = grad.new_empty(g.B, g.n, g.C, g.Wb)
+            for b in range(g.B):
+                for lo, hi, win in windows.parts(b):
+                    torch.bmm(win, gprod[b, lo:hi].transpose(1, 2), out=gblk[b, lo:hi])
+            grad_left = gblk.transpose(1, 2).reshape(g.B, g.C, g.H, g.Wp)[..., : g.W]
         if ctx.needs_input_grad[1]:
-            grad_right = _right_gradient(lp, grad, H, W, D, Wb)
+            grad_right = _right_gradient(lp, grad, g)
         return grad_left, grad_right, None, None
 
 
-def _left_blocks(lp_b: Tensor, n: int, Wb: int, HWp: int) -> Tensor:
-    """``(n, Wb, C)`` view of one padded left map ``(C, H, Wp)``; row blocks are ``Wb`` apart in memory."""
-    C = lp_b.shape[0]
-    return lp_b.as_strided((n, Wb, C), (Wb, 1, HWp))
+def _left_blocks(lp_b: Tensor, g: _Geometry) -> Tensor:
+    """``(n, Wb, C)`` view of one left map ``(C, H, Wp)``; row blocks are ``Wb`` apart in memory."""
+    return lp_b.as_strided((g.n, g.Wb, g.C), (g.Wb, 1, g.HWp))
 
 
-def _right_windows(rp_b: Tensor, n: int, C: int, Wb: int, K: int, HWp: int) -> Tensor:
-    """``(n, C, K)`` overlapping windows of one flat right map (``C * HWp + D - 1`` elements, zero lead)."""
-    return rp_b.as_strided((n, C, K), (Wb, HWp, 1))
-
-
-def _band_view(prod: Tensor, H: int, nb: int, Wb: int, K: int, D: int) -> Tensor:
+def _band_view(prod: Tensor, g: _Geometry) -> Tensor:
     """``(B, H, nb, Wb, D)`` view of the products ``(B, n, Wb, K)`` at ``j = i + e``; ``e = D-1-d``."""
-    B = prod.shape[0]
-    return prod.as_strided((B, H, nb, Wb, D), (H * nb * Wb * K, nb * Wb * K, Wb * K, K + 1, 1))
+    n, Wb, K = g.n, g.Wb, g.K
+    return prod.as_strided((g.B, g.H, g.nb, Wb, g.D), (n * Wb * K, g.nb * Wb * K, Wb * K, K + 1, 1))
 
 
-def _band_valid(nb: int, Wb: int, D: int, device: torch.device) -> Tensor:
+def _band_valid(g: _Geometry, device: torch.device) -> Tensor:
     """``(nb, Wb, D)`` bool: pixel ``x = k * Wb + i`` has a right partner at displacement ``d = D-1-e``."""
-    x = torch.arange(nb * Wb, device=device).view(nb, Wb, 1)
-    e = torch.arange(D, device=device)
-    return x >= (D - 1 - e)
+    x = torch.arange(g.Wp, device=device).view(g.nb, g.Wb, 1)
+    e = torch.arange(g.D, device=device)
+    return x >= (g.D - 1 - e)
 
 
-def _right_gradient(lp: Tensor, grad: Tensor, H: int, W: int, D: int, Wb: int) -> Tensor:
+def _right_gradient(lp: Tensor, grad: Tensor, g: _Geometry) -> Tensor:
     """``d loss / d right`` of ``correlation``: the same banded product seen from the right map.
 
-    ``gr[c, j] = sum_d left[c, j + d] * g[d, j + d] / C``. Per block of ``Wb`` right pixels that is
+    ``gr[c, j] = sum_d left[c, j + d] * grad[d, j + d] / C``. Per block of ``Wb`` right pixels that is
     ``(C, K) @ (K, Wb)``, with forward-looking left windows (flat layout, zero tail) and a band matrix that holds
-    ``g[d, j0 + jj + d]`` at ``(jj, jj + d)``; beyond the row's end it holds zeros. Computing it directly avoids
+    ``grad[d, j0 + jj + d]`` at ``(jj, jj + d)``; beyond the row's end it holds zeros. Computing it directly avoids
     summing overlapping window gradients.
     """
-    B, C = lp.shape[:2]
-    Wp = lp.shape[-1]
-    nb = Wp // Wb
-    HWp, n, P, K = H * Wp, H * nb, D - 1, Wb + D - 1
+    B, C, H, W, D, Wb = g.B, g.C, g.H, g.W, g.D, g.Wb
+    Wp, HWp, n, P, K = g.Wp, g.HWp, g.n, g.P, g.K
     lf = lp.new_empty(B, C * HWp + P)
     lf[:, : C * HWp] = lp.reshape(B, -1)
     lf[:, C * HWp :] = 0
-    # g as (B, H, x, d) with room for x up to Wp + D - 2; the skewed view below reads g[d, j0 + jj + d].
+    # grad as (B, H, x, d) with room for x up to Wp + D - 2; the skewed view reads grad[d, j0 + jj + d].
     gx = grad.new_zeros(B, H, Wp + P, D)
     torch.mul(grad.permute(0, 2, 3, 1), 1.0 / C, out=gx[:, :, :W])
-    skew = gx.as_strided((B, H, nb, Wb, D), (H * (Wp + P) * D, (Wp + P) * D, Wb * D, D, D + 1))
+    skew = gx.as_strided((B, H, g.nb, Wb, D), (H * (Wp + P) * D, (Wp + P) * D, Wb * D, D, D + 1))
     band = grad.new_zeros(B, n, Wb, K)
-    _band_view(band, H, nb, Wb, K, D).copy_(skew)
+    _band_view(band, g).copy_(skew)
     gblk = grad.new_empty(B, n, C, Wb)
     for b in range(B):
         windows = lf[b].as_strided((n, C, K), (Wb, HWp, 1))
