@@ -564,7 +564,7 @@ def _flying_scene(rng: np.random.Generator, W: int, H: int, monkaa: bool = False
             rad = r * rng.uniform(0.4, 1.0, k)
             shape = _Polygon(np.stack([cx + rad * np.cos(ang), cy + rad * np.sin(ang)], 1))
         else:
-            half_w = r * rng.uniform(0.4, 1.0) if kind == "box" else rng.uniform(1.5, 5) * s
+            half_w = r * rng.uniform(0.4, 1.0) if kind == "box" else max(1.5, rng.uniform(1.5, 5) * s)
             half_l = r * (rng.uniform(0.5, 1.0) if kind == "box" else rng.uniform(1.5, 3.0))
             th = rng.uniform(0, np.pi)
             ex, ey = np.cos(th), np.sin(th)
@@ -575,7 +575,8 @@ def _flying_scene(rng: np.random.Generator, W: int, H: int, monkaa: bool = False
             shape = _Polygon(np.array(pts))
         d0 = d_lo + (d_hi - d_lo) * rng.random() ** 1.3
         # Slants bounded so the object never dips behind the background over its extent.
-        ext = max(shape.x_range[1] - shape.x_range[0], shape.y_range[1] - shape.y_range[0], 1.0) / 2
+        (x0, x1), (y0, y1) = shape.x_range, shape.y_range
+        ext = max(abs(x0 - cx), abs(x1 - cx), abs(y0 - cy), abs(y1 - cy), 1.0)
         smax = min(0.15, 0.4 * (d0 - d_lo + 1.0) / ext)
         oa, ob = rng.uniform(-smax, smax, 2)
         oc = d0 - oa * cx - ob * cy
