@@ -238,15 +238,16 @@ def _right_gradient(lp: Tensor, grad: Tensor, g: _Geometry) -> Tensor:
     """``d loss / d right`` of ``correlation``: the same banded product seen from the right map.
 
     ``gr[c, j] = sum_d left[c, j + d] * grad[d, j + d] / C``. Per block of ``Wb`` right pixels that is
-    ``(C, K) @ (K, Wb)``, with forward-looking left windows (flat layout, zero tail) and a band matrix that holds
+    ``(C, K) @ (K, Wb)``, with forward-looking left windows (flat layout, as in ``_RightWindows``) and a band that holds
     ``grad[d, j0 + jj + d]`` at ``(jj, jj + d)``; beyond the row's end it holds zeros. Computing it directly avoids
     summing overlapping window gradients.
     """
     B, C, H, W, D, Wb = g.B, g.C, g.H, g.W, g.D, g.Wb
     Wp, HWp, n, P, K = g.Wp, g.HWp, g.n, g.P, g.K
-    lf = lp.new_empty(B, C * HWp + P)
-    lf[:, : C * HWp] = lp.reshape(B, -1)
-    lf[:, C * HWp :] = 0
+    # Windows read lp in place; only the last q windows run past the map's storage: they use a zero-tailed copy.
+    q = g.q
+    tail = lp.new_zeros(B, C, q * Wb + P)
+    tail[..., : q * Wb] = lp.reshape(B, C, HWp)[..., HWp - q * Wb :]
     # grad as (B, H, x, d) with room for x up to Wp + D - 2; the skewed view reads grad[d, j0 + jj + d].
     gx = grad.new_zeros(B, H, Wp + P, D)
     torch.mul(grad.permute(0, 2, 3, 1), 1.0 / C, out=gx[:, :, :W])
@@ -255,8 +256,10 @@ def _right_gradient(lp: Tensor, grad: Tensor, g: _Geometry) -> Tensor:
     _band_view(band, g).copy_(skew)
     gblk = grad.new_empty(B, n, C, Wb)
     for b in range(B):
-        windows = lf[b].as_strided((n, C, K), (Wb, HWp, 1))
-        torch.bmm(windows, band[b].transpose(1, 2), out=gblk[b])
+        main = lp[b].as_strided((n - q, C, K), (Wb, HWp, 1))
+        torch.bmm(main, band[b, : n - q].transpose(1, 2), out=gblk[b, : n - q])
+        last = tail[b].as_strided((q, C, K), (Wb, q * Wb + P, 1))
+        torch.bmm(last, band[b, n - q :].transpose(1, 2), out=gblk[b, n - q :])
     return gblk.transpose(1, 2).reshape(B, C, H, Wp)[..., :W]
 
 

@@ -145,6 +145,20 @@ def test_correlation_float32_matches_loop_values_and_gradients():
 
 
 # One block per row; two blocks of 27 over a row padded to 54; D > W.
+def test_correlation_backward_from_a_sum_and_with_one_input_trainable():
+    # loss = volume.sum() hands backward an expanded (stride-0) gradient; frozen inputs get no gradient.
+    left = rand(2, 8, 3, 70, dtype=torch.float32, seed=37).requires_grad_()
+    right = rand(2, 8, 3, 70, dtype=torch.float32, seed=38)
+    (ours,) = torch.autograd.grad(correlation(left, right, 40).sum(), (left,))
+    (ref,) = torch.autograd.grad(correlation_loop(left, right, 40).sum(), (left,))
+    torch.testing.assert_close(ours, ref, rtol=1e-4, atol=1e-5)
+    right.requires_grad_()
+    left = left.detach()
+    (ours,) = torch.autograd.grad(correlation(left, right, 40).sum(), (right,))
+    (ref,) = torch.autograd.grad(correlation_loop(left, right, 40).sum(), (right,))
+    torch.testing.assert_close(ours, ref, rtol=1e-4, atol=1e-5)
+
+
 @pytest.mark.parametrize("B,C,H,W,D", [(2, 2, 2, 7, 4), (1, 1, 1, 53, 5), (1, 1, 1, 4, 6)])
 def test_correlation_gradcheck(B, C, H, W, D):
     left = rand(B, C, H, W, seed=7).requires_grad_()
