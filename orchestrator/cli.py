@@ -24,28 +24,37 @@ def _fail(code: int, message: str) -> None:
     sys.exit(code)
 
 
+def _bad_input_types() -> tuple[type, ...]:
+    """Exception types that mean bad input; only from modules already imported (nothing imports torch here)."""
+    from .spec import SpecError
+
+    types: list[type] = [SpecError]
+    for module, name in (("esnet.data.io", "DataError"), ("esnet.models.checkpoint", "CheckpointLoadError")):
+        if module in sys.modules:
+            types.append(getattr(sys.modules[module], name))
+    return tuple(types)
+
+
 def handles_errors(fn):
     """Known failures become one line on stderr and an exit status; no traceback."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
-        from esnet.data import DataError
-        from esnet.models import CheckpointLoadError
-
         from .runner import StageFailed, Stopped
-        from .spec import SpecError
         from .store import LockHeld
 
         try:
             return fn(*args, **kwargs)
-        except (SpecError, DataError, CheckpointLoadError) as exc:
-            _fail(EXIT_BAD_INPUT, str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
         except LockHeld as exc:
             _fail(EXIT_BUSY, str(exc))
         except StageFailed as exc:
             _fail(EXIT_FAILED, str(exc))
         except (Stopped, KeyboardInterrupt) as exc:
             _fail(EXIT_STOPPED, str(exc) or "stopped")
+        except Exception as exc:
+            if isinstance(exc, _bad_input_types()):
+                _fail(EXIT_BAD_INPUT, str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+            raise
 
     return wrapper
 

@@ -8,7 +8,6 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from stages.checkpoint import CheckpointStore
 from stages.config import DataRef, ModelConfig, StageConfig
 
 from .data import Datasets
@@ -53,6 +52,8 @@ class OrchestratorContext:
     warnings: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
+        from stages.checkpoint import CheckpointStore
+
         self.checkpoints = CheckpointStore(StageDir(self.work_dir).checkpoints, warn=self.warn)
 
     def dataset(self, ref: DataRef):
@@ -63,6 +64,10 @@ class OrchestratorContext:
             self.tracker.log_metrics(self.run_id, metrics, step)
 
     def save_checkpoint(self, state: dict, step: int) -> Path:
+        # Metrics still in the tracker's memory would be lost by a kill after this checkpoint: a resume only
+        # re-logs the steps after it. Send (or spool) them first.
+        if self.tracker is not None and self.rank == 0:
+            self.tracker.flush()
         state = {**state, "mlflow_run_id": self.run_id or ""}
         return self.checkpoints.save(state, step)
 

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from esnet.data import DataError, build_dataset
-
 from .graph import synthetic_identity
 from .spec import DatasetSpec
 from .store import Workspace
@@ -28,6 +26,8 @@ class Datasets:
 
     def identity_or_none(self, ds: DatasetSpec, split: str | None) -> str | None:
         """For `plan`: None where real data is absent (the key is then unknown)."""
+        from esnet.data import DataError
+
         try:
             return self.identity(ds, split)
         except DataError:
@@ -51,5 +51,7 @@ class Datasets:
         split = ds.split(split)
         key = (ds.name, ds.kind, str(ds.root), ds.synthetic, split, tuple(sorted(ds.options.items())))
         if key not in self._cache:
+            from esnet.data import build_dataset
+
             self._cache[key] = build_dataset(ds.kind, self.root(ds), split, **ds.build_kwargs())
         return self._cache[key]

@@ -21,11 +21,10 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from esnet.data import DataError
 from stages import StageStopped, get_kind
 
 from . import __version__
-from .context import OrchestratorContext, StopFlag, warn
+from .context import StopFlag, warn
 from .data import Datasets
 from .graph import stage_keys, topological_order
 from .spec import PipelineSpec
@@ -156,7 +155,7 @@ class Runner:
                     "pipeline_file": str(spec.path),
                 },  # fmt: skip
                 params=_flatten("", {k: v for k, v in spec.resolved.items() if k != "stages"}, {}),
-                **({"resume_run_id": resume_parent} if resume_parent else {}),
+                resume_run_id=resume_parent,
             )
             if resume_parent is None:
                 import yaml
@@ -212,13 +211,13 @@ class Runner:
         with lock:
             if lock.stale:
                 warn(f"stage {p.name}: taking over the lock left by dead process {lock.stale.get('pid')}")
+            mine = record["stages"].get(p.name, {})
             try:
-                done = sd.record()
+                done = sd.record(verify=not (mine.get("key") == p.key and mine.get("run_id")))
             except ValueError as exc:
-                warn(f"stage {p.name}: {exc}; redoing the stage from its newest checkpoint")
+                warn(f"stage {p.name}: {exc}; redoing the stage (from its newest checkpoint if it has one)")
                 sd.record_path.unlink(missing_ok=True)
                 done = None
-            mine = record["stages"].get(p.name, {})
             if done is not None and mine.get("key") == p.key and mine.get("run_id"):
                 self.out(f"{counter} {p.name}: done (key {p.key}), skipped")
                 return {**mine, "state": DONE, "spent_s": 0.0, "saved_s": 0.0}
@@ -246,8 +245,9 @@ class Runner:
         info = sd.run_info()
         upstream = None
         if st.upstream is not None:
-            up_key = record["keys"][st.upstream]
-            upstream = self.workspace.stage(up_key).final
+            up = self.workspace.stage(record["keys"][st.upstream])
+            up.record(verify=True)  # a damaged hand-over must not start a stage from wrong weights
+            upstream = up.final
         run_id = self.tracker.start_stage_run(
             parent, spec.experiment, p.name,
             tags={"stage": p.name, "stage_key": p.key, "kind": p.kind, "pipeline": spec.name},
@@ -256,6 +256,8 @@ class Runner:
         )  # fmt: skip
         sd.write_run_info({"run_id": run_id, "pipeline": spec.name, "stage": p.name})
         self.out(f"{counter} {p.name}: {'resuming' if resuming else 'running'} {p.kind} (key {p.key})")
+        from .context import OrchestratorContext
+
         ctx = OrchestratorContext(
             name=p.name, config=st.config, model=spec.model, seed=spec.seed, work_dir=sd.root, upstream=upstream,
             spec=spec, datasets=datasets, tracker=self.tracker, run_id=run_id, stop=self.stop,
@@ -283,6 +285,7 @@ class Runner:
             "key": p.key, "kind": p.kind, "stage": p.name, "pipeline": spec.name, "run_id": run_id,
             "checkpoint": result.checkpoint.name if result.checkpoint else None,
             "checkpoint_path": str(result.checkpoint) if result.checkpoint else None, "sha256": sha,
+            "size": result.checkpoint.stat().st_size if result.checkpoint else None,
             "metrics": result.metrics, "seconds": result.seconds, "version": __version__, "finished": time.time(),
         }  # fmt: skip
         if sha:
@@ -358,7 +361,3 @@ class _signals:
     def __exit__(self, *exc):
         for sig, h in self.previous.items():
             signal.signal(sig, h)
-
-
-def describe_data_error(exc: DataError) -> str:
-    return str(exc).splitlines()[0]

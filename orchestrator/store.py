@@ -156,8 +156,10 @@ class StageDir:
     def checkpoints(self) -> Path:
         return self.root / "checkpoints"
 
-    def record(self) -> dict | None:
-        """The done record, checked against the final checkpoint's sha256; ValueError when damaged."""
+    def record(self, verify: bool = False) -> dict | None:
+        """The done record, checked against the final checkpoint: its size always, its sha256 with `verify`
+        (hashing a full-size model takes a while, so it is done where the checkpoint is about to be used).
+        ValueError when damaged."""
         rec = read_json(self.record_path)
         if rec is None:
             return None
@@ -165,7 +167,9 @@ class StageDir:
             raise ValueError(f"{self.record_path} is damaged (missing fields)")
         if rec.get("checkpoint"):
             path = self.root / rec["checkpoint"]
-            if not path.exists() or sha256_file(path) != rec.get("sha256"):
+            if not path.exists() or path.stat().st_size != rec.get("size"):
+                raise ValueError(f"{path} is missing or not the size recorded in {self.record_path.name}")
+            if verify and sha256_file(path) != rec.get("sha256"):
                 raise ValueError(f"{path} does not match the sha256 in {self.record_path.name}")
         return rec
 

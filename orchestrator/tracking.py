@@ -429,8 +429,18 @@ class Tracker:
 
     # ----------------------------------------------------------------------------------------------- public API
 
-    def start_pipeline_run(self, experiment: str, run_name: str, tags: dict[str, str], params: dict[str, str]) -> str:
-        """Create the parent run of one pipeline run; returns its id (a placeholder when offline)."""
+    def start_pipeline_run(
+        self,
+        experiment: str,
+        run_name: str,
+        tags: dict[str, str],
+        params: dict[str, str],
+        resume_run_id: str | None = None,
+    ) -> str:
+        """Create the parent run of one pipeline run, or continue ``resume_run_id`` (an interrupted pipeline run);
+        returns its id (a placeholder when offline)."""
+        if resume_run_id:
+            return self.start_stage_run("", experiment, run_name, tags, params, resume_run_id=resume_run_id)
         return self._create_run(experiment, run_name, tags, params, parent=None)
 
     def start_stage_run(

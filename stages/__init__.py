@@ -1,9 +1,9 @@
 """Stage kinds (pretrain, train, finetune, evaluate, benchmark) behind one small contract (stages.base).
 
-Importing this package registers the kinds in `stages.base.REGISTRY`.
+The kinds (and torch with them) are imported on first use of `get_kind`, so tools that only read configs or
+plan a pipeline start fast.
 """
 
-from . import kinds  # noqa: F401  (registers the kinds)
 from .base import REGISTRY, StageContext, StageKind, StageResult, StageStopped, get_kind, register
 
 __all__ = ["REGISTRY", "StageContext", "StageKind", "StageResult", "StageStopped", "get_kind", "register"]

@@ -81,6 +81,8 @@ def register(kind_cls: type) -> type:
 
 
 def get_kind(name: str) -> StageKind:
+    from . import kinds  # noqa: F401  (registers the kinds on first use)
+
     if name not in REGISTRY:
         raise ValueError(f"unknown stage kind {name!r}: expected one of {', '.join(sorted(REGISTRY))}")
     return REGISTRY[name]
