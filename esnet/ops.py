@@ -359,7 +359,7 @@ def warp(x: Tensor, disparity: Tensor, padding: str = "border") -> Tensor:
 
 
 def deform_conv2d(
-    x: Tensor, offset: Tensor, weight: Tensor, bias: Tensor | None = None, padding: int = 1, dilation: int = 1
+    x: Tensor, offset: Tensor, weight: Tensor, padding: int = 1, dilation: int = 1, bias: Tensor | None = None
 ) -> Tensor:
     """Deformable 2-D convolution (v1, stride 1, bilinear sampling, zeros outside the image), in plain torch.
 
@@ -368,8 +368,8 @@ def deform_conv2d(
         offset: ``(B, 2 K K, Ho, Wo)`` in pixels, torchvision layout: for tap ``k = ky * K + kx`` channel ``2k`` is
             ``dy`` and channel ``2k + 1`` is ``dx``. ``Ho = H + 2 padding - dilation (K - 1)``, likewise ``Wo``.
         weight: ``(Cout, Cin, K, K)``.
-        bias: optional ``(Cout,)``.
         padding, dilation: as in ``Conv2d``.
+        bias: optional ``(Cout,)``.
 
     Returns:
         ``(B, Cout, Ho, Wo)``: ``out[:, o, y, x] = sum_{c, k} weight[o, c, ky, kx] * x[:, c, py, px]`` with
@@ -380,6 +380,8 @@ def deform_conv2d(
             "deform_conv2d: expected x (B, Cin, H, W), offset (B, 2*K*K, Ho, Wo), weight (Cout, Cin, K, K); got "
             f"{tuple(x.shape)}, {tuple(offset.shape)}, {tuple(weight.shape)}"
         )
+    _check_count(padding, "padding", minimum=0)
+    _check_count(dilation, "dilation", minimum=1)
     B, Cin, H, W = x.shape
     Cout, Cw, K, K2 = weight.shape
     if K != K2 or Cw != Cin:
@@ -447,7 +449,7 @@ class DeformConv2d(nn.Module):
             nn.init.uniform_(self.bias, -bound, bound)
 
     def forward(self, x: Tensor, offset: Tensor) -> Tensor:
-        return deform_conv2d(x, offset, self.weight, self.bias, self.padding, self.dilation)
+        return deform_conv2d(x, offset, self.weight, self.padding, self.dilation, bias=self.bias)
 
     def extra_repr(self) -> str:
         return (

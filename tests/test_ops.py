@@ -319,7 +319,7 @@ def test_deform_conv2d_matches_reference(B, Cin, Cout, H, W, K, padding, dilatio
     offset = rand(B, 2 * K * K, Ho, Wo, seed=23) * 1.5  # reaches outside the image too
     weight = rand(Cout, Cin, K, K, seed=24)
     bias = rand(Cout, seed=25)
-    out = deform_conv2d(x, offset, weight, bias, padding=padding, dilation=dilation)
+    out = deform_conv2d(x, offset, weight, padding=padding, dilation=dilation, bias=bias)
     expected = ref_deform(x, offset, weight, bias, padding=padding, dilation=dilation)
     torch.testing.assert_close(out, expected, rtol=1e-9, atol=1e-9)
 
@@ -365,7 +365,7 @@ def test_deform_conv2d_gradcheck():
     offset = fractional(rand(1, 18, 3, 4, seed=32)).requires_grad_()
     weight = rand(2, 2, 3, 3, seed=33).requires_grad_()
     bias = rand(2, seed=34).requires_grad_()
-    assert torch.autograd.gradcheck(lambda a, o, w, b: deform_conv2d(a, o, w, b), (x, offset, weight, bias))
+    assert torch.autograd.gradcheck(lambda a, o, w, b: deform_conv2d(a, o, w, bias=b), (x, offset, weight, bias))
 
 
 def test_deform_conv2d_module_parameters():
@@ -376,7 +376,7 @@ def test_deform_conv2d_module_parameters():
     with_bias = DeformConv2d(3, 5, 3, padding=1, bias=True)
     assert with_bias.bias.shape == (5,)
     x, off = rand(1, 3, 4, 4, dtype=torch.float32), rand(1, 18, 4, 4, dtype=torch.float32)
-    torch.testing.assert_close(with_bias(x, off), deform_conv2d(x, off, with_bias.weight, with_bias.bias))
+    torch.testing.assert_close(with_bias(x, off), deform_conv2d(x, off, with_bias.weight, bias=with_bias.bias))
     assert with_bias(x, off).shape == (1, 5, 4, 4)
 
 
@@ -391,4 +391,6 @@ def test_deform_conv2d_rejects_bad_input():
     with pytest.raises(ValueError, match="expected x"):
         deform_conv2d(torch.zeros(2, 4, 5), torch.zeros(1, 18, 4, 5), w)
     with pytest.raises(ValueError, match="bias"):
-        deform_conv2d(x, torch.zeros(1, 18, 4, 5), w, torch.zeros(2))
+        deform_conv2d(x, torch.zeros(1, 18, 4, 5), w, bias=torch.zeros(2))
+    with pytest.raises(ValueError, match="dilation"):
+        deform_conv2d(x, torch.zeros(1, 18, 4, 5), w, dilation=0)
