@@ -289,6 +289,18 @@ def local_correlation(left: Tensor, right: Tensor, radius: int = 2) -> Tensor:
     if radius == 0:
         return (left * right).mean(1, keepdim=True)
     W = left.shape[-1]
+    if left.is_contiguous(memory_format=torch.channels_last) and left.shape[1] > 1:
+        # NHWC (the models run channels_last): channels are innermost, so one pass per displacement (a product and
+        # a contiguous channel sum over the overlapping columns) is cheap, while padding or a banded matmul would
+        # first copy both maps into NCHW. 2R + 1 passes (5 in ESNet), each vectorised over the whole map.
+        lt, rt = left.permute(0, 2, 3, 1), right.permute(0, 2, 3, 1)  # contiguous (B, H, W, C) views
+        out = left.new_zeros(left.shape[0], left.shape[2], W, 2 * radius + 1)
+        for k in range(2 * radius + 1):
+            d = k - radius
+            lo, hi = max(d, 0), min(W, W + d)  # x - d must stay in [0, W)
+            if lo < hi:
+                out[:, :, lo:hi, k] = (lt[:, :, lo:hi] * rt[:, :, lo - d : hi - d]).mean(-1)
+        return out.permute(0, 3, 1, 2)  # (B, 2R + 1, H, W), itself channels_last
     if left.shape[1] < _LOCAL_MATMUL_MIN_CHANNELS:
         # Few channels (images): a matmul over C this short is no faster than plain products, so broadcast over the
         # 2R + 1 shifted views at once; the (B, 2R + 1, C, H, W) product is small for small C.

@@ -49,7 +49,10 @@ def test_iconv_equals_the_transposed_convolution_it_replaces():
     nn.init.normal_(iconv.bias)
     ref = nn.ConvTranspose2d(7, 5, 3, 1, 1)
     ref.load_state_dict(iconv.state_dict())
-    assert iconv.weight.shape == (7, 5, 3, 3)  # ConvTranspose2d layout: state dicts stay compatible
+    assert iconv.state_dict()["weight"].shape == (7, 5, 3, 3)  # ConvTranspose2d layout: state dicts unchanged
+    back = IConv(7, 5)
+    back.load_state_dict(ref.state_dict())
+    torch.testing.assert_close(back.weight, iconv.weight)
     x = torch.randn(2, 7, 9, 11, dtype=torch.float64)
     torch.testing.assert_close(iconv.double()(x), ref.double()(x))
 

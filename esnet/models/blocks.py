@@ -33,7 +33,14 @@ class ResBlock(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         out = F.relu(self.bn1(self.conv1(x)), inplace=True)
         out = self.bn2(self.conv2(out))
-        skip = x if self.shortcut is None else self.shortcut(x)
+        if self.shortcut is None:
+            skip = x
+        else:
+            # A strided 1x1 conv only reads every stride-th pixel: subsample first (the same result, half the time).
+            conv, bn = self.shortcut
+            stride = conv.stride[0]
+            sub = x[:, :, ::stride, ::stride] if stride > 1 else x
+            skip = bn(F.conv2d(sub, conv.weight, conv.bias))
         return F.relu(out + skip, inplace=True)
 
 
@@ -48,20 +55,33 @@ class Deconv(nn.Module):
         return F.leaky_relu(self.up(x), 0.1, inplace=True)
 
 
-class IConv(nn.ConvTranspose2d):
-    """The authors' stride-1 3x3 ConvTranspose2d ("iconv"), run as the equivalent ordinary convolution.
+class IConv(nn.Conv2d):
+    """The authors' stride-1 3x3 ConvTranspose2d ("iconv"), held and run as the equivalent ordinary convolution.
 
     A stride-1 transposed convolution equals a convolution with the kernel flipped in space and its in/out axes
-    swapped. PyTorch's CPU path does not hand ConvTranspose2d to oneDNN, so running it as conv2d is much faster;
-    the parameter stays in ConvTranspose2d layout (cin, cout, 3, 3) so state dicts are unchanged.
+    swapped. PyTorch's CPU path does not hand ConvTranspose2d to oneDNN, so this runs as conv2d; the weight is
+    stored in conv layout so no copy is made per forward pass, and state-dict hooks translate from and to the
+    ConvTranspose2d layout (cin, cout, 3, 3): checkpoints stay those of the authors' architecture.
     """
 
     def __init__(self, cin: int, cout: int) -> None:
         super().__init__(cin, cout, 3, 1, 1, bias=True)
+        self._register_state_dict_hook(IConv._to_transposed_layout)
+        self._register_load_state_dict_pre_hook(IConv._from_transposed_layout)
 
-    def forward(self, x: torch.Tensor, output_size=None) -> torch.Tensor:  # noqa: ARG002 - signature of the base
-        weight = self.weight.transpose(0, 1).flip(2, 3)
-        return F.conv2d(x, weight, self.bias, 1, 1)
+    @staticmethod
+    def _swap(w: torch.Tensor) -> torch.Tensor:  # its own inverse
+        return w.transpose(0, 1).flip(2, 3).contiguous()
+
+    @staticmethod
+    def _to_transposed_layout(module, state_dict, prefix, local_metadata):
+        state_dict[prefix + "weight"] = IConv._swap(state_dict[prefix + "weight"])
+
+    @staticmethod
+    def _from_transposed_layout(state_dict, prefix, *args):
+        key = prefix + "weight"
+        if key in state_dict:
+            state_dict[key] = IConv._swap(state_dict[key])
 
 
 def predict(cin: int, cout: int = 1) -> nn.Conv2d:
@@ -82,7 +102,11 @@ def upsample_to(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
 def init_weights(module: nn.Module) -> None:
     """Kaiming-normal conv weights and zero biases, as the authors initialise."""
     for m in module.modules():
-        if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)) or type(m).__name__ == "DeformConv2d":
+        if isinstance(m, IConv):
+            # Held in conv layout: fan_out here is the transposed conv's fan_in (cout * 9), as the authors init.
+            nn.init.kaiming_normal_(m.weight, mode="fan_out")
+            nn.init.zeros_(m.bias)
+        elif isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)) or type(m).__name__ == "DeformConv2d":
             nn.init.kaiming_normal_(m.weight)
             if getattr(m, "bias", None) is not None:
                 nn.init.zeros_(m.bias)

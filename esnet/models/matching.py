@@ -32,7 +32,8 @@ class FMM(nn.Module):
         disp = upsample_to(coarse, fl) / 2**self.scale
         warped = warp(fr, disp, padding="border")
         corr = F.leaky_relu(local_correlation(fl, warped, RADIUS), 0.1)
-        dist = torch.linalg.vector_norm(fl - warped, dim=1, keepdim=True)
+        diff = fl - warped
+        dist = (diff * diff).sum(1, keepdim=True).sqrt()  # the L2 norm; linalg.vector_norm is slow over few channels
         return torch.cat([corr, dist], dim=1)
 
 

@@ -107,9 +107,13 @@ class StereoNet(nn.Module):
             # ESNet-M's heads at s = 3, 2, 1 also emit the occlusion-mask logits used one scale finer.
             self.pred.append(predict(up_out[i], 2 if masked and 1 <= s <= 3 else 1))
         init_weights(self)
+        # oneDNN runs convolutions (transposed ones included) much faster on NHWC: weights and activations stay in
+        # channels_last throughout; shapes, values and state dicts are unchanged.
+        self.to(memory_format=torch.channels_last)
 
     def forward(self, left: torch.Tensor, right: torch.Tensor) -> StereoOutput:
         check_inputs(left, right, multiple=64)
+        left, right = (x.contiguous(memory_format=torch.channels_last) for x in (left, right))
         f = self.encoder(left, right)
         skips = [f["conv5_1"], f["conv4_1"], f["conv3_1"], f["conv2_l"], f["conv1_l"], left]
         # Features matched by ESNet's FMM at scales 2, 1, 0.
@@ -128,13 +132,18 @@ class StereoNet(nn.Module):
                 corr, mask_s = matcher(f["conv2_l"], f["conv2_r"], x, coarse, mask)
                 parts.append(corr)
                 masks.append(mask_s)
-            x = self.iconv[i](torch.cat(parts, dim=1))
+            x = self.iconv[i](torch.cat([_nhwc(t) for t in parts], dim=1))
             out = self.pred[i](x)
             if out.shape[1] == 2:
                 out, mask = out[:, :1], out[:, 1:]
             disps.append(out)
         disps[-1] = F.relu(disps[-1])
         return StereoOutput(disparities=disps[::-1], mask_logits=masks[::-1] if masks else None)
+
+
+def _nhwc(x: torch.Tensor) -> torch.Tensor:
+    # A concat of mixed memory formats falls back to a slow path.
+    return x.contiguous(memory_format=torch.channels_last)
 
 
 def check_inputs(left: torch.Tensor, right: torch.Tensor, multiple: int = 1) -> None:

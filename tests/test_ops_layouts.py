@@ -1,0 +1,38 @@
+"""The models run channels_last: every op must give the NCHW result (values and gradients) on NHWC inputs."""
+
+import pytest
+import torch
+
+from esnet.ops import correlation, deform_conv2d, disparity_offsets, local_correlation, warp
+
+
+def nhwc(x):
+    return x.contiguous(memory_format=torch.channels_last)
+
+
+@pytest.mark.parametrize("channels", [1, 3, 16])
+@pytest.mark.parametrize("radius", [1, 2])
+def test_local_correlation_nhwc_equals_nchw(channels, radius):
+    torch.manual_seed(0)
+    left, right = (
+        torch.randn(2, channels, 5, 9, dtype=torch.float64),
+        torch.randn(2, channels, 5, 9, dtype=torch.float64),
+    )
+    torch.testing.assert_close(
+        local_correlation(nhwc(left), nhwc(right), radius), local_correlation(left, right, radius)
+    )
+    a, b = nhwc(left).requires_grad_(), nhwc(right).requires_grad_()
+    assert torch.autograd.gradcheck(lambda x, y: local_correlation(x, y, radius), (a, b))
+
+
+def test_correlation_warp_and_deform_nhwc_equal_nchw():
+    torch.manual_seed(0)
+    left, right = torch.randn(1, 8, 6, 20), torch.randn(1, 8, 6, 20)
+    torch.testing.assert_close(correlation(nhwc(left), nhwc(right), 6), correlation(left, right, 6))
+    disp = torch.rand(1, 1, 6, 20) * 5
+    torch.testing.assert_close(warp(nhwc(left), disp), warp(left, disp))
+    weight = torch.randn(8, 8, 3, 3)
+    offsets = disparity_offsets(disp)
+    torch.testing.assert_close(
+        deform_conv2d(nhwc(left), offsets, nhwc(weight)), deform_conv2d(left, offsets, weight), atol=1e-5, rtol=1e-5
+    )
