@@ -35,11 +35,9 @@ def count_flops(fn) -> int:
 
 def bench_model(name, args, device, floor_gflops):
     model = build_model(name, width=args.width).to(device).eval()
-    memory_format = torch.channels_last if args.channels_last else torch.contiguous_format
-    model = model.to(memory_format=memory_format)
     b, c, h, w = args.size
-    left = torch.randn(b, c, h, w, device=device).contiguous(memory_format=memory_format)
-    right = torch.randn(b, c, h, w, device=device).contiguous(memory_format=memory_format)
+    left = torch.randn(b, c, h, w, device=device)
+    right = torch.randn(b, c, h, w, device=device)
     autocast = (
         torch.autocast(device.type, dtype=DTYPES[args.dtype]) if DTYPES[args.dtype] is not None else nullcontext()
     )
@@ -106,7 +104,6 @@ def main(argv=None) -> dict:
     p.add_argument("--size", type=int, nargs=4, default=[1, 3, 576, 960], metavar=("B", "C", "H", "W"))
     p.add_argument("--device", default="cpu")
     p.add_argument("--dtype", choices=sorted(DTYPES), default="fp32")
-    p.add_argument("--channels-last", action="store_true")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--skip-correlation", action="store_true")
@@ -116,7 +113,7 @@ def main(argv=None) -> dict:
     torch.manual_seed(0)
 
     floor = dense_conv_gflops(device, DTYPES[args.dtype] or torch.float32)
-    print(f"machine: {machine()}; device {device}, {args.dtype}, channels_last={args.channels_last}")
+    print(f"machine: {machine()}; device {device}, {args.dtype} (the models run channels_last internally)")
     print(f"dense 3x3 conv throughput: {floor:.0f} GFLOP/s (the FLOP floor below)")
     results = {"machine": machine(), "args": vars(args) | {"json": str(args.json)}, "dense_gflops": floor}
     rows = [bench_model(name, args, device, floor) for name in args.models]

@@ -17,6 +17,8 @@ import torch
 
 from esnet.fileio import DiskFullError, atomic_write_bytes
 
+from . import faults
+
 MAGIC = b"ESNCKPT1"
 _NAME = re.compile(r"^state-(\d{10})\.ckpt$")
 
@@ -67,7 +69,7 @@ class CheckpointStore:
     def save(self, state: dict, step: int) -> Path:
         path = self.path(step)
         try:
-            atomic_write_bytes(path, encode(state))
+            atomic_write_bytes(path, encode(state), before_rename=_checkpoint_written)
         except DiskFullError as exc:
             raise CheckpointError(f"{exc.strerror}; the stage stops here, rerun once space is free") from exc
         for old in self.steps()[: -self.keep]:
@@ -98,3 +100,10 @@ class CheckpointStore:
         """Remove every training state (the stage is done and its final checkpoint recorded)."""
         for step in self.steps():
             self.path(step).unlink(missing_ok=True)
+        # Temp files of writes that a kill interrupted before their rename: never read, only disk space.
+        for tmp in self.folder.glob(".state-*.ckpt.tmp-*") if self.folder.is_dir() else ():
+            tmp.unlink(missing_ok=True)
+
+
+def _checkpoint_written() -> None:
+    faults.point("checkpoint-write")

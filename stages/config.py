@@ -40,7 +40,6 @@ class Runtime(Strict):
     """How a stage runs, not what it computes: never part of the stage key."""
 
     device: Literal["auto", "cpu", "cuda"] = "auto"
-    channels_last: bool = False
     compile: bool = False
     num_workers: Annotated[int, Field(ge=0, le=64)] = 1
     log_every: Annotated[int, Field(ge=1)] = 10

@@ -15,7 +15,7 @@ from esnet.losses import UnsupervisedLossConfig, supervised_loss, unsupervised_l
 from esnet.models import build_model, load_model
 from esnet.visualize import colorize_disparity, error_map, gray, panel
 
-from .base import StageContext, StageResult, register
+from .base import StageContext, StageResult, StageStopped, register
 from .config import DataRef
 from .evaluation import PairResult, predictions, score
 from .kinds_config import (
@@ -139,6 +139,8 @@ class Evaluate:
 
         def with_pictures(results):
             for i, r in enumerate(results):
+                if ctx.should_stop():  # nothing to checkpoint: a continued run evaluates again from the first pair
+                    raise StageStopped(f"stage {ctx.name} stopped after {i} pairs")
                 if i < cfg.visualize and ctx.rank == 0:
                     artifacts.append(_visualize(r, folder, i))
                 yield r

@@ -89,8 +89,6 @@ def run_training(
     if state is None and ctx.upstream is not None:
         _load_upstream(model, ctx)
     model.to(device)
-    if rt.channels_last:
-        model.to(memory_format=torch.channels_last)
     net = model
     if ctx.world_size > 1:
         net = nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
@@ -120,6 +118,9 @@ def run_training(
                     "seconds": seconds + (time.perf_counter() - started),
                     "skipped": skipped,
                     "rng": rng_state(),
+                    # The running sums of the next log point, so a resumed run logs the values an uninterrupted
+                    # one logs even when checkpoints and log points do not line up.
+                    "meter": {"sums": dict(meter.sums), "count": meter.count},
                 },
                 pos.step,
             )
@@ -139,10 +140,12 @@ def run_training(
                         ctx.rank, ctx.world_size)  # fmt: skip
             # The LR and Adam's moments restart each round, as the authors run every round as a fresh training.
             optimiser = torch.optim.Adam(net.parameters(), lr=lr, betas=(0.9, 0.999), amsgrad=True)
+            meter = _Meter()
             if state is not None and pos.round == r and pos.iteration > 0:
                 optimiser.load_state_dict(state["optimizer"])
+                saved = state.get("meter") or {}  # absent in checkpoints of earlier versions
+                meter.sums, meter.count = dict(saved.get("sums", {})), int(saved.get("count", 0))
             state = None
-            meter = _Meter()
             if pos.iteration < plan.total:
                 net.train()
                 for batch in loader(data, plan, pos.iteration, rt.num_workers):
@@ -153,7 +156,7 @@ def run_training(
                     if "left" not in batch:  # every sample of the batch was bad and skipped
                         terms = {}
                     else:
-                        batch = _to_device(batch, device, rt.channels_last)
+                        batch = _to_device(batch, device)
                         with autocast(device, cfg.amp):
                             out = net(batch["left"], batch["right"])
                             loss, terms = loss_fn(out, batch, rnd)
@@ -198,15 +201,8 @@ def _round_length(rnd: Round, data, batch_size: int) -> int:
     return rnd.iterations if rnd.iterations is not None else rnd.epochs * max(1, len(data) // batch_size)
 
 
-def _to_device(batch: dict, device: torch.device, channels_last: bool) -> dict:
-    out = {}
-    for k, v in batch.items():
-        if isinstance(v, torch.Tensor):
-            v = v.to(device, non_blocking=True)
-            if channels_last and v.dim() == 4 and v.shape[1] == 3:
-                v = v.contiguous(memory_format=torch.channels_last)
-        out[k] = v
-    return out
+def _to_device(batch: dict, device: torch.device) -> dict:
+    return {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
 
 
 def _stop_requested(ctx: StageContext, device: torch.device) -> bool:
