@@ -20,9 +20,9 @@ from torch.utils.flop_counter import FlopCounterMode
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import dense_conv_gflops, machine, median_ms, peak_memory_mib  # noqa: E402
-from esnet.ops import correlation, correlation_loop  # noqa: E402
 
 from esnet.models import build_model  # noqa: E402
+from esnet.ops import correlation, correlation_loop  # noqa: E402
 
 DTYPES = {"fp32": None, "bf16": torch.bfloat16}
 
