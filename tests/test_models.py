@@ -153,3 +153,11 @@ def test_bad_input_raises_value_error_saying_what_was_expected():
         model(torch.randn(1, 3, 60, 64), torch.randn(1, 3, 60, 64))
     with pytest.raises(ValueError, match="shape of left"):
         predict(model, torch.randn(1, 3, 50, 70), torch.randn(1, 3, 50, 71))
+
+
+def test_fmm_gradient_is_finite_where_features_match_exactly():
+    # ReLU features are often exactly equal (both 0): the L2 channel must not send inf/NaN back (it once did).
+    fl = torch.zeros(1, 4, 8, 16, requires_grad=True)
+    fr = torch.zeros(1, 4, 8, 16, requires_grad=True)
+    FMM(1)(fl, fr, torch.zeros(1, 1, 4, 8)).sum().backward()
+    assert torch.isfinite(fl.grad).all() and torch.isfinite(fr.grad).all()

@@ -32,8 +32,8 @@ class FMM(nn.Module):
         disp = upsample_to(coarse, fl) / 2**self.scale
         warped = warp(fr, disp, padding="border")
         corr = F.leaky_relu(local_correlation(fl, warped, RADIUS), 0.1)
-        diff = fl - warped
-        dist = (diff * diff).sum(1, keepdim=True).sqrt()  # the L2 norm; linalg.vector_norm is slow over few channels
+        # vector_norm, not sqrt(sum of squares): its gradient at a zero difference is 0, not inf (NaN weights).
+        dist = torch.linalg.vector_norm(fl - warped, dim=1, keepdim=True)
         return torch.cat([corr, dist], dim=1)
 
 
