@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import errno
 import os
+from collections.abc import Callable
 from pathlib import Path
 
 
@@ -20,11 +21,14 @@ def fsync_dir(path: str | os.PathLike) -> None:
         os.close(fd)
 
 
-def atomic_write_bytes(path: str | os.PathLike, data: bytes, durable: bool = True) -> None:
+def atomic_write_bytes(
+    path: str | os.PathLike, data: bytes, durable: bool = True, before_rename: Callable[[], None] | None = None
+) -> None:
     """Write `data` to `path` via a temp file in the same folder and a rename.
 
     durable=True also fsyncs the file and its folder, so the write survives a power cut, not only a kill. On any
     failure the temp file is removed and whatever `path` held before is untouched; ENOSPC becomes DiskFullError.
+    `before_rename` is called once the temp file is complete (a fault-injection point for tests).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -35,6 +39,8 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes, durable: bool = Tru
             f.flush()
             if durable:
                 os.fsync(f.fileno())
+        if before_rename is not None:
+            before_rename()
         os.replace(tmp, path)
     except BaseException as exc:
         tmp.unlink(missing_ok=True)

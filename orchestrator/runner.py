@@ -21,16 +21,18 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from stages import StageStopped, get_kind
+from stages import StageStopped, faults, get_kind
 
 from . import __version__
 from .context import StopFlag, warn
 from .data import Datasets
 from .graph import stage_keys, topological_order
 from .spec import PipelineSpec
-from .store import LockHeld, StageDir, Workspace, sha256_file
+from .store import LockHeld, StageDir, Workspace, read_json, sha256_file
 
 DONE, REUSE, RESUME, RUN, UNKNOWN = "done", "reuse", "resume", "run", "unknown"
+PARENT_TAG = "mlflow.parentRunId"  # MLflow's link from a child run to its parent
+WORKSPACE_TAG = "orchestrator.workspace"  # on parent runs: the workspace's id (Workspace.identity)
 
 
 class StageFailed(Exception):
@@ -116,6 +118,8 @@ class Runner:
         try:
             with _signals(self.stop):
                 for spec in specs:
+                    if self.stop.is_set():
+                        raise Stopped(f"stopped before {spec.name}; continue with: {self.continue_hint()}")
                     summaries.append(self.run_pipeline(spec))
         finally:
             if self._tracker is not None:
@@ -129,11 +133,18 @@ class Runner:
     def run_pipeline(self, spec: PipelineSpec) -> dict:
         ws = self.workspace
         datasets = Datasets(ws)
-        with ws.pipeline_lock(spec.name, spec.seed).acquire(wait=self.wait, note={"pipeline": str(spec.path)}):
+        label = f"{spec.name} (seed {spec.seed}, {spec.schedule})"
+        lock = ws.pipeline_lock(spec.name, spec.seed)
+        with lock.acquire(wait=self.wait, note={"pipeline": str(spec.path)}):
+            if lock.stale:
+                warn(f"{label}: taking over the lock left by dead process {lock.stale.get('pid')}")
             stages = plan(spec, ws, datasets, strict_data=True)
-            previous = ws.pipeline_record(spec.name, spec.seed) or {}
+            try:
+                previous = read_json(ws.pipeline_record_path(spec.name, spec.seed)) or {}
+            except ValueError as exc:
+                warn(f"{label}: {exc}; starting a new pipeline run (stages already done are reused, not retrained)")
+                previous = {}
             keys = {p.name: p.key for p in stages}
-            label = f"{spec.name} (seed {spec.seed}, {spec.schedule})"
             if (
                 previous.get("status") == "FINISHED"
                 and previous.get("keys") == keys
@@ -141,9 +152,11 @@ class Runner:
             ):
                 self.out(f"{label}: up to date, nothing to run")
                 return previous
-            resume_parent = previous.get("parent_run_id") if previous.get("keys") == keys else None
+            recorded = previous.get("parent_run_id") if previous.get("keys") == keys else None
             if previous.get("status") == "FINISHED":
-                resume_parent = None
+                recorded = None
+            # A process killed between creating the parent run and recording it left that run RUNNING: adopt it.
+            resume_parent = recorded or self._orphan_parent(spec, previous.get("parent_run_id"))
             parent = self.tracker.start_pipeline_run(
                 spec.experiment,
                 f"{spec.name}-seed{spec.seed}",
@@ -153,11 +166,12 @@ class Runner:
                     "model": spec.model.arch,
                     "seed": str(spec.seed),
                     "pipeline_file": str(spec.path),
+                    WORKSPACE_TAG: ws.identity(),
                 },  # fmt: skip
                 params=_flatten("", {k: v for k, v in spec.resolved.items() if k != "stages"}, {}),
                 resume_run_id=resume_parent,
             )
-            if resume_parent is None:
+            if recorded is None:  # a new or adopted run (an adopted one may have died before this upload)
                 import yaml
 
                 self.tracker.log_text(parent, yaml.safe_dump(spec.resolved, sort_keys=False), "pipeline.resolved.yaml")
@@ -172,13 +186,15 @@ class Runner:
                 "status": "RUNNING",
                 "keys": keys,
                 "stages": {k: v for k, v in previous.get("stages", {}).items() if v.get("key") == keys.get(k)},
-                "started": previous.get("started") if resume_parent else time.time(),
+                "started": previous.get("started") if recorded else time.time(),
             }
             ws.write_pipeline_record(spec.name, spec.seed, record)
             self.out(f"{label}: {len(stages)} stages")
             status = "FAILED"
             try:
                 for i, p in enumerate(stages, 1):
+                    if self.stop.is_set():  # a signal during a stage that does not check it, or a hand-over
+                        raise Stopped(label)
                     info = self._run_stage(spec, p, datasets, parent, record, f"[{i}/{len(stages)}]")
                     record["stages"][p.name] = info
                     ws.write_pipeline_record(spec.name, spec.seed, record)
@@ -215,12 +231,25 @@ class Runner:
             try:
                 done = sd.record(verify=not (mine.get("key") == p.key and mine.get("run_id")))
             except ValueError as exc:
-                warn(f"stage {p.name}: {exc}; redoing the stage (from its newest checkpoint if it has one)")
+                start = "its newest checkpoint" if sd.has_checkpoints() else "the start (no checkpoint is left)"
+                warn(f"stage {p.name}: {exc}; redoing the stage from {start}")
                 sd.record_path.unlink(missing_ok=True)
+                if not sd.has_checkpoints():  # the finished run belongs to the lost result: the redo gets its own
+                    (sd.root / "run.json").unlink(missing_ok=True)
                 done = None
+            if done is not None and sd.checkpoints.is_dir() and any(sd.checkpoints.iterdir()):
+                from stages.checkpoint import CheckpointStore
+
+                CheckpointStore(sd.checkpoints).prune()  # a kill came between the record and the prune
             if done is not None and mine.get("key") == p.key and mine.get("run_id"):
                 self.out(f"{counter} {p.name}: done (key {p.key}), skipped")
                 return {**mine, "state": DONE, "spent_s": 0.0, "saved_s": 0.0}
+            if done is not None and done.get("run_id") and done["run_id"] == self._stage_run(parent, spec, p):
+                # Done by this very pipeline run, which was killed before it recorded the hand-over.
+                self.out(f"{counter} {p.name}: done (key {p.key}), finishing its hand-over")
+                self.tracker.close_orphans([done["run_id"]], "FINISHED")
+                return {"key": p.key, "state": RUN, "run_id": done["run_id"], "metrics": done.get("metrics", {}),
+                        "spent_s": float(done.get("seconds", 0.0)), "saved_s": 0.0, "kind": p.kind}  # fmt: skip
             if done is not None:
                 return self._reuse(spec, p, done, parent, counter)
             return self._execute(spec, st, p, sd, datasets, parent, record, counter)
@@ -233,6 +262,7 @@ class Runner:
                   "checkpoint_path": str(done.get("checkpoint_path") or ""),
                   "checkpoint_sha256": str(done.get("sha256") or "")},
             params={},
+            resume_run_id=self._stage_run(parent, spec, p, reused=True),  # one made before a kill: no second one
         )  # fmt: skip
         if done.get("metrics"):
             self.tracker.log_metrics(run_id, done["metrics"], 0)
@@ -252,7 +282,8 @@ class Runner:
             parent, spec.experiment, p.name,
             tags={"stage": p.name, "stage_key": p.key, "kind": p.kind, "pipeline": spec.name},
             params=_flatten("", st.config.model_dump(mode="json"), {}),
-            resume_run_id=info.get("run_id"),
+            # run.json is written just after the run is created: a kill in between leaves the run to find by tags
+            resume_run_id=info.get("run_id") or self._stage_run(parent, spec, p),
         )  # fmt: skip
         sd.write_run_info({"run_id": run_id, "pipeline": spec.name, "stage": p.name})
         self.out(f"{counter} {p.name}: {'resuming' if resuming else 'running'} {p.kind} (key {p.key})")
@@ -291,11 +322,32 @@ class Runner:
         if sha:
             self.tracker.set_tags(run_id, {"checkpoint_path": str(result.checkpoint), "checkpoint_sha256": sha})
         self.tracker.log_metrics(run_id, {f"final/{k}": v for k, v in result.metrics.items()}, 0)
+        self.tracker.flush()  # a kill after the record must not lose them: the stage is not executed again
         sd.write_record(done)  # the stage is done from here on
+        faults.point("handover")
         self.tracker.end_run(run_id, "FINISHED")
         ctx.checkpoints.prune()
         return {"key": p.key, "state": RESUME if resuming else RUN, "run_id": run_id, "metrics": result.metrics,
                 "spent_s": wall, "saved_s": 0.0, "kind": p.kind}  # fmt: skip
+
+    def _stage_run(self, parent: str, spec: PipelineSpec, p: StagePlan, reused: bool = False) -> str | None:
+        """The id of a run already made for this stage under `parent` (reused or not), if MLflow can tell."""
+        runs = self.tracker.find_runs(spec.experiment, tags={PARENT_TAG: parent, "stage": p.name, "stage_key": p.key})
+        runs = [r for r in runs if ("reused_from" in r.tags) == reused]
+        return runs[0].run_id if runs else None
+
+    def _orphan_parent(self, spec: PipelineSpec, known: str | None) -> str | None:
+        """A RUNNING parent run of this pipeline, seed and workspace that no record names: its process died right
+        after creating it. We hold the pipeline lock, so no live process owns it. Returns the newest such run and
+        closes the others (and `known`, the recorded one that is not continued) as KILLED."""
+        tags = {"pipeline": spec.name, "seed": str(spec.seed), WORKSPACE_TAG: self.workspace.identity()}
+        runs = self.tracker.find_runs(spec.experiment, tags=tags, status="RUNNING")
+        orphans = [r.run_id for r in runs if PARENT_TAG not in r.tags and "stage" not in r.tags and r.run_id != known]
+        stale = orphans[1:] + ([known] if known else [])
+        for run_id in stale:  # with their stage runs a kill left RUNNING (a continued stage is set RUNNING again)
+            children = self.tracker.find_runs(spec.experiment, tags={PARENT_TAG: run_id}, status="RUNNING")
+            self.tracker.close_orphans([run_id, *(r.run_id for r in children)], "KILLED")
+        return orphans[0] if orphans else None
 
     def _distributed(self, spec: PipelineSpec, p: StagePlan, run_id: str):
         """Run a training stage under torchrun with `nproc` processes (orchestrator.worker)."""

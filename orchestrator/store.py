@@ -8,6 +8,7 @@
   pipelines/<name>/seed-<n>.json the last run of a pipeline with that seed (stage keys, states, run ids)
   data/<identity>/               synthetic worlds, generated on first use
   mlflow.db, mlartifacts/        the default MLflow store
+  workspace-id                   a random id, tagged on parent runs so a shared MLflow store tells workspaces apart
 """
 
 from __future__ import annotations
@@ -19,11 +20,13 @@ import os
 import shutil
 import socket
 import time
+import uuid
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from esnet.fileio import atomic_write_bytes
+from stages import faults
 
 DEFAULT_WORKSPACE = "runs"
 
@@ -46,6 +49,7 @@ def sha256_file(path: Path) -> str:
 
 
 def write_json(path: Path, payload: Any) -> None:
+    faults.point("record-write")
     atomic_write_bytes(path, (json.dumps(payload, indent=2, sort_keys=True) + "\n").encode())
 
 
@@ -204,6 +208,20 @@ class Workspace:
     @property
     def exists(self) -> bool:
         return (self.root / "stages").is_dir()
+
+    def identity(self) -> str:
+        """The workspace's random id, created on first use (by whichever process links its file first)."""
+        path = self.root / "workspace-id"
+        if not path.exists():
+            tmp = path.with_name(f".workspace-id.tmp-{os.getpid()}")
+            tmp.write_text(uuid.uuid4().hex + "\n")
+            try:
+                os.link(tmp, path)  # atomic and exclusive: two processes creating it at once agree on one id
+            except FileExistsError:
+                pass
+            finally:
+                tmp.unlink(missing_ok=True)
+        return path.read_text().strip()
 
     def stage(self, key: str) -> StageDir:
         return StageDir(self.root / "stages" / key)

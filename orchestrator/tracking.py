@@ -38,6 +38,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from stages import faults
+
 PLACEHOLDER_PREFIX = "local-"
 LOCAL_ID_TAG = "orchestrator.local_id"  # on every run we create, so a replay can find a run whose create reply was lost
 PARENT_TAG = "mlflow.parentRunId"
@@ -922,6 +924,7 @@ class Tracker:
 
     def _apply(self, record: dict, report: SyncReport, *, replay: bool):
         """Perform one operation against MLflow; raises on failure (the caller decides: spool, drop or stop)."""
+        faults.point("tracking-send")
         op = record.get("op")
         client = self._client()
         if op == "create_run":
