@@ -94,10 +94,27 @@ def correlation(left: Tensor, right: Tensor, max_disp: int = 40) -> Tensor:
     W = left.shape[-1]
     # Displacements of W or more never reach inside the image: their channels are all zero.
     d_eff = min(max_disp, W)
-    out = _BandCorrelation.apply(left.contiguous(), right.contiguous(), d_eff, _block_width(W, d_eff))
+    out = _band_correlation(left, right, d_eff, _block_width(W, d_eff))
     if d_eff < max_disp:
         out = F.pad(out, (0, 0, 0, 0, 0, max_disp - d_eff))
     return out
+
+
+def _band_correlation(left: Tensor, right: Tensor, D: int, Wb: int) -> Tensor:
+    """Dispatch on memory layout: channels_last maps (the models' layout) stay NHWC, anything else goes NCHW.
+
+    Converting between the two is a full transpose of both maps, which costs more than the correlation itself.
+    """
+    if _is_nhwc(left) or _is_nhwc(right):
+        nhwc = torch.channels_last
+        return _BandCorrelationNHWC.apply(
+            left.contiguous(memory_format=nhwc), right.contiguous(memory_format=nhwc), D, Wb
+        )
+    return _BandCorrelation.apply(left.contiguous(), right.contiguous(), D, Wb)
+
+
+def _is_nhwc(x: Tensor) -> bool:
+    return x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous()
 
 
 def _block_width(W: int, D: int) -> int:
@@ -216,6 +233,97 @@ class _BandCorrelation(torch.autograd.Function):
         return grad_left, grad_right, None, None
 
 
+class _BandCorrelationNHWC(torch.autograd.Function):
+    """``correlation`` on channels_last maps: the same banded matmuls, laid out for NHWC.
+
+    With channels innermost the whole batch is one flat sequence of pixels, ``(B * H * Wp, C)``: left blocks
+    ``(Wb, C)`` and right windows ``(K, C)`` start ``Wb`` pixels apart everywhere, so one ``bmm`` covers all
+    ``N = B * n`` blocks, and both gradients come out of their ``bmm`` already in NHWC order. Only the first ``q``
+    windows (before the first pixel) and, in backward, the last ``q`` forward-looking left windows (past the last
+    pixel) use small zero-padded copies; rows that need padding to whole blocks use a padded copy of the maps.
+    """
+
+    @staticmethod
+    def forward(ctx, left: Tensor, right: Tensor, D: int, Wb: int) -> Tensor:  # type: ignore[override]
+        g = _Geometry(*left.shape, D, Wb)
+        lp, rp = (_nhwc_rows(t, g) for t in (left, right))  # (B, H, Wp, C) contiguous
+        N, C, K, P, q = g.B * g.n, g.C, g.K, g.P, g.q
+        blocks = lp.as_strided((N, g.Wb, C), (g.Wb * C, C, 1))
+        head = rp.new_zeros(P + q * g.Wb, C)
+        head[P:] = rp.view(-1, C)[: q * g.Wb]
+        prod = left.new_empty(N, g.Wb, K)
+        torch.bmm(blocks[:q], head.as_strided((q, C, K), (g.Wb * C, 1, C)), out=prod[:q])
+        main = rp.as_strided((N - q, C, K), (g.Wb * C, 1, C), rp.storage_offset() + (q * g.Wb - P) * C)
+        torch.bmm(blocks[q:], main, out=prod[q:])
+        band = _band_view(prod.view(g.B, g.n, g.Wb, K), g)  # (B, H, nb, Wb, D), e = D-1-d
+        out_rev = torch.where(_band_valid(g, left.device), band, prod.new_zeros(()))
+        out = out_rev.view(g.B, g.H, g.Wp, D)[:, :, : g.W].flip(-1)
+        out.mul_(1.0 / C)
+        ctx.save_for_backward(lp, rp)
+        ctx.geometry = g
+        return out.permute(0, 3, 1, 2)  # (B, D, H, W), channels_last
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad: Tensor):  # type: ignore[override]
+        lp, rp = ctx.saved_tensors
+        g = ctx.geometry
+        N, C, K, P, q, Wb = g.B * g.n, g.C, g.K, g.P, g.q, g.Wb
+        grad_left = grad_right = None
+        if ctx.needs_input_grad[0]:
+            gd = grad.permute(0, 2, 3, 1).flip(-1).mul_(1.0 / C)  # (B, H, W, D), e = D-1-d
+            if g.Wp != g.W:
+                gd = F.pad(gd, (0, 0, 0, g.Wp - g.W))
+            gprod = grad.new_zeros(g.B, g.n, Wb, K)
+            valid = _band_valid(g, grad.device)
+            _band_view(gprod, g).copy_(torch.where(valid, gd.view(g.B, g.H, g.nb, Wb, g.D), gd.new_zeros(())))
+            gprod = gprod.view(N, Wb, K)
+            # (Wb, C) = gprod (Wb, K) @ right window (K, C): the result rows are NHWC pixels.
+            glp = grad.new_empty(g.B, g.H, g.Wp, C)
+            gl_blocks = glp.view(N, Wb, C)
+            head = rp.new_zeros(P + q * Wb, C)
+            head[P:] = rp.view(-1, C)[: q * Wb]
+            torch.bmm(gprod[:q], head.as_strided((q, K, C), (Wb * C, C, 1)), out=gl_blocks[:q])
+            main = rp.as_strided((N - q, K, C), (Wb * C, C, 1), rp.storage_offset() + (q * Wb - P) * C)
+            torch.bmm(gprod[q:], main, out=gl_blocks[q:])
+            grad_left = glp[:, :, : g.W].permute(0, 3, 1, 2)
+        if ctx.needs_input_grad[1]:
+            band = _right_band(grad, g).view(N, Wb, K)
+            grp = grad.new_empty(g.B, g.H, g.Wp, C)
+            gr_blocks = grp.view(N, Wb, C)
+            # Forward-looking left windows (K, C) start at each block; the last q run past the last pixel.
+            main = lp.as_strided((N - q, K, C), (Wb * C, C, 1))
+            torch.bmm(band[: N - q], main, out=gr_blocks[: N - q])
+            tail = lp.new_zeros(q * Wb + P, C)
+            tail[: q * Wb] = lp.view(-1, C)[lp.numel() // C - q * Wb :]
+            torch.bmm(band[N - q :], tail.as_strided((q, K, C), (Wb * C, C, 1)), out=gr_blocks[N - q :])
+            grad_right = grp[:, :, : g.W].permute(0, 3, 1, 2)
+        return grad_left, grad_right, None, None
+
+
+def _nhwc_rows(x: Tensor, g: _Geometry) -> Tensor:
+    """``(B, H, Wp, C)`` contiguous view of a channels_last map, zero-padding rows to whole blocks if needed."""
+    rows = x.permute(0, 2, 3, 1)
+    if g.Wp == g.W:
+        return rows
+    return F.pad(rows, (0, 0, 0, g.Wp - g.W))
+
+
+def _right_band(grad: Tensor, g: _Geometry) -> Tensor:
+    """``(B, n, Wb, K)`` band for ``d loss / d right``: ``grad[d, j0 + jj + d] / C`` at ``(jj, jj + d)``.
+
+    Built from ``grad`` laid out as ``(B, H, x, d)`` with zero room for ``x`` up to ``Wp + D - 2`` (past the row's
+    end), through a skewed view; see ``_right_gradient``.
+    """
+    B, H, W, D, Wb, Wp, P = g.B, g.H, g.W, g.D, g.Wb, g.Wp, g.P
+    gx = grad.new_zeros(B, H, Wp + P, D)
+    torch.mul(grad.permute(0, 2, 3, 1), 1.0 / g.C, out=gx[:, :, :W])
+    skew = gx.as_strided((B, H, g.nb, Wb, D), (H * (Wp + P) * D, (Wp + P) * D, Wb * D, D, D + 1))
+    band = grad.new_zeros(B, g.n, Wb, g.K)
+    _band_view(band, g).copy_(skew)
+    return band
+
+
 def _left_blocks(lp_b: Tensor, g: _Geometry) -> Tensor:
     """``(n, Wb, C)`` view of one left map ``(C, H, Wp)``; row blocks are ``Wb`` apart in memory."""
     return lp_b.as_strided((g.n, g.Wb, g.C), (g.Wb, 1, g.HWp))
@@ -242,18 +350,12 @@ def _right_gradient(lp: Tensor, grad: Tensor, g: _Geometry) -> Tensor:
     ``grad[d, j0 + jj + d]`` at ``(jj, jj + d)``; beyond the row's end it holds zeros. Computing it directly avoids
     summing overlapping window gradients.
     """
-    B, C, H, W, D, Wb = g.B, g.C, g.H, g.W, g.D, g.Wb
-    Wp, HWp, n, P, K = g.Wp, g.HWp, g.n, g.P, g.K
+    B, C, H, W, Wb = g.B, g.C, g.H, g.W, g.Wb
+    Wp, HWp, n, P, K, q = g.Wp, g.HWp, g.n, g.P, g.K, g.q
     # Windows read lp in place; only the last q windows run past the map's storage: they use a zero-tailed copy.
-    q = g.q
     tail = lp.new_zeros(B, C, q * Wb + P)
     tail[..., : q * Wb] = lp.reshape(B, C, HWp)[..., HWp - q * Wb :]
-    # grad as (B, H, x, d) with room for x up to Wp + D - 2; the skewed view reads grad[d, j0 + jj + d].
-    gx = grad.new_zeros(B, H, Wp + P, D)
-    torch.mul(grad.permute(0, 2, 3, 1), 1.0 / C, out=gx[:, :, :W])
-    skew = gx.as_strided((B, H, g.nb, Wb, D), (H * (Wp + P) * D, (Wp + P) * D, Wb * D, D, D + 1))
-    band = grad.new_zeros(B, n, Wb, K)
-    _band_view(band, g).copy_(skew)
+    band = _right_band(grad, g)
     gblk = grad.new_empty(B, n, C, Wb)
     for b in range(B):
         main = lp[b].as_strided((n - q, C, K), (Wb, HWp, 1))

@@ -167,16 +167,40 @@ def test_correlation_gradcheck(B, C, H, W, D):
     assert torch.autograd.gradcheck(lambda a, b: correlation(a, b, D), (left, right), fast_mode=W > 16)
 
 
+@pytest.mark.parametrize("layout", ["nchw", "nhwc"])
 @pytest.mark.parametrize("W,D,block", [(10, 4, 3), (10, 4, 2), (9, 5, 4), (12, 1, 5)])
-def test_correlation_row_blocking_values_and_gradcheck(W, D, block):
+def test_correlation_row_blocking_values_and_gradcheck(layout, W, D, block):
     # The public op only cuts rows wider than 32 px; force narrow blocks (halo over 1-2 previous blocks, a padded
     # last block, a single displacement) on tiny maps so that the full Jacobian check stays cheap.
-    from esnet.ops import _BandCorrelation
+    from esnet.ops import _band_correlation
 
-    left = rand(2, 3, 2, W, seed=35).requires_grad_()
-    right = rand(2, 3, 2, W, seed=36).requires_grad_()
-    torch.testing.assert_close(_BandCorrelation.apply(left, right, D, block), ref_correlation(left, right, range(D)))
-    assert torch.autograd.gradcheck(lambda a, b: _BandCorrelation.apply(a, b, D, block), (left, right))
+    memory_format = torch.channels_last if layout == "nhwc" else torch.contiguous_format
+    left = rand(2, 3, 2, W, seed=35).contiguous(memory_format=memory_format).requires_grad_()
+    right = rand(2, 3, 2, W, seed=36).contiguous(memory_format=memory_format).requires_grad_()
+    torch.testing.assert_close(_band_correlation(left, right, D, block), ref_correlation(left, right, range(D)))
+    assert torch.autograd.gradcheck(lambda a, b: _band_correlation(a, b, D, block), (left, right))
+
+
+@pytest.mark.parametrize("left_nhwc,right_nhwc", [(True, True), (True, False), (False, True)])
+def test_correlation_channels_last_inputs(left_nhwc, right_nhwc):
+    # The models run channels_last: such maps are correlated in place and give a channels_last volume.
+    def layout(x, nhwc):
+        return x.contiguous(memory_format=torch.channels_last) if nhwc else x
+
+    left = rand(2, 16, 3, 96, dtype=torch.float32, seed=39)
+    right = rand(2, 16, 3, 96, dtype=torch.float32, seed=40)
+    g = rand(2, 40, 3, 96, dtype=torch.float32, seed=41)
+    a = layout(left, left_nhwc).requires_grad_()
+    b = layout(right, right_nhwc).requires_grad_()
+    out = correlation(a, b, 40)
+    assert out.is_contiguous(memory_format=torch.channels_last)
+    ref_a, ref_b = left.clone().requires_grad_(), right.clone().requires_grad_()
+    ref = correlation_loop(ref_a, ref_b, 40)
+    assert (out - ref).abs().max() <= 1e-5
+    for ours, theirs in zip(
+        torch.autograd.grad(out, (a, b), g), torch.autograd.grad(ref, (ref_a, ref_b), g), strict=True
+    ):
+        torch.testing.assert_close(ours, theirs, rtol=1e-4, atol=1e-5)
 
 
 def test_correlation_accepts_non_contiguous_inputs():
