@@ -104,14 +104,18 @@ def main() -> None:
 @seed_option
 @click.option("--wait", is_flag=True, help="Wait for locks held by another process instead of refusing.")
 @click.option("--nproc", type=click.IntRange(1, 1024), default=1, help="Run training stages under DDP (torchrun).")
+@click.option("--skip-data-check", is_flag=True,
+              help="Do not load every sample of real datasets first (bad ones then follow on_bad_sample).")  # fmt: skip
 @handles_errors
-def run(pipelines, workspace, overrides, seeds, wait, nproc):
+def run(pipelines, workspace, overrides, seeds, wait, nproc, skip_data_check):
     """Run pipelines: done stages are skipped, stages done by another schedule reused, interrupted ones resumed.
 
     Several pipelines given together run in order and share their common prefixes. Ctrl-C or SIGTERM
-    checkpoints the running stage and stops; the same command continues.
+    checkpoints the running stage and stops; the same command continues. Every sample of the real datasets is
+    loaded once per workspace before anything is created: a bad one stops here (exit 2) unless the stages
+    reading it skip bad samples.
     """
-    from .data import Datasets
+    from .data import Datasets, check_real_data, record_checks
     from .runner import Runner, plan
     from .store import Workspace, workspace_path
 
@@ -119,7 +123,9 @@ def run(pipelines, workspace, overrides, seeds, wait, nproc):
     root = workspace_path(workspace)
     for spec in specs:  # real data must be readable before anything is created
         plan(spec, None, Datasets(None), strict_data=True)
+    checked = [] if skip_data_check else check_real_data(specs, Workspace(root), out=click.echo)
     ws = Workspace(root).create()
+    record_checks(checked)
 
     def make_tracker():
         from .tracking import Tracker

@@ -61,19 +61,13 @@ def predict_pair(checkpoint: Path, left: Path, right: Path, out: Path) -> np.nda
 
 
 def check_dataset(kind: str, root: Path, split: str | None) -> tuple[str, list[str]]:
+    from .data import scan
+
     dataset = build_dataset(kind, root, split)
-    bad, lo, hi, density = [], np.inf, -np.inf, []
-    for i in range(len(dataset)):
-        try:
-            s = dataset[i]
-        except DataError as exc:
-            bad.append(str(exc).splitlines()[0])
-            continue
-        if "disparity" in s and s["valid"].any():
-            d = s["disparity"][s["valid"]]
-            lo, hi = min(lo, float(d.min())), max(hi, float(d.max()))
-            density.append(float(s["valid"].mean()))
+    bad, good = scan(dataset)
     lines = [f"{kind} at {root} (split {split or 'default'}): {len(dataset)} pairs, {len(bad)} bad"]
-    if density:
-        lines.append(f"disparity {lo:.2f}..{hi:.2f} px, valid pixels {100 * np.mean(density):.1f}% on average")
+    if good:
+        lo, hi = min(g["lo"] for g in good), max(g["hi"] for g in good)
+        density = np.mean([g["density"] for g in good])
+        lines.append(f"disparity {lo:.2f}..{hi:.2f} px, valid pixels {100 * density:.1f}% on average")
     return "\n".join(lines), bad
