@@ -522,7 +522,7 @@ def deform_conv2d(
     py = (base_y + off[:, :, 0]).reshape(B, KK * Ho, Wo)
     px = (base_x + off[:, :, 1]).reshape(B, KK * Ho, Wo)
     # All taps in one grid_sample call: the taps are stacked along the sampled height.
-    cols = _sample(x, px, py, "zeros").view(B, Cin * KK, Ho * Wo)
+    cols = _sample(x, px, py, "zeros").reshape(B, Cin * KK, Ho * Wo)
     out = torch.matmul(weight.reshape(Cout, Cin * KK), cols).view(B, Cout, Ho, Wo)
     if bias is not None:
         out = out + bias.view(1, Cout, 1, 1)
