@@ -5,6 +5,7 @@ sees, whatever the worker count. Under DDP each rank takes its share of every gl
 
 from __future__ import annotations
 
+import signal
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -101,6 +102,13 @@ class PlanSampler(Sampler):
             yield self.plan.batch(it, order)
 
 
+def _ignore_stop_signals(worker_id: int) -> None:
+    # A SIGTERM sent to the whole process group (systemd, Kubernetes, pkill) must reach only the main process,
+    # which checkpoints and then shuts its workers down; a worker dying first would turn a clean stop into a crash.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
 def loader(dataset: Augmented, plan: Plan, start: int, num_workers: int) -> DataLoader:
     return DataLoader(
         dataset,
@@ -109,4 +117,5 @@ def loader(dataset: Augmented, plan: Plan, start: int, num_workers: int) -> Data
         collate_fn=collate,
         persistent_workers=False,
         prefetch_factor=2 if num_workers else None,
+        worker_init_fn=_ignore_stop_signals if num_workers else None,
     )
