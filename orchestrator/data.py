@@ -88,8 +88,6 @@ def check_real_data(specs, workspace: Workspace, out=None) -> list[tuple[Path, d
     A split whose fingerprint (Datasets.identity) was checked before in this workspace is not loaded again.
     Returns the (cache path, result) pairs to record once the workspace exists (`record_checks`).
     """
-    from esnet.data import DataError
-
     from .context import warn
 
     policies: dict[tuple, list[str]] = {}
@@ -126,6 +124,8 @@ def check_real_data(specs, workspace: Workspace, out=None) -> list[tuple[Path, d
         more = f" (and {len(bad) - 1} more bad samples; `orchestrate data check {ds.kind} {ds.root}` lists them)"
         first = bad[0] + (more if len(bad) > 1 else "")
         if "error" in policies[where]:
+            from esnet.data import DataError  # here only: a run on synthetic data alone never imports torch
+
             raise DataError(first)
         warn(f"{ds.kind} {where[2]} at {ds.root}: {len(bad)} bad sample(s), skipped (on_bad_sample: skip): {first}")
     return todo
