@@ -27,7 +27,6 @@ pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parents[1]
 SF_K = ROOT / "pipelines" / "smoke" / "sf_k.yaml"
 SF_DS_K = ROOT / "pipelines" / "smoke" / "sf_ds_k.yaml"
-STAGES = ["k", "k_val", "sf"]
 KILLED = -signal.SIGKILL
 
 
