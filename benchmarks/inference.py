@@ -106,10 +106,13 @@ def main(argv=None) -> dict:
     p.add_argument("--dtype", choices=sorted(DTYPES), default="fp32")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--warmup", type=int, default=2)
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0 = default); 1 is steadier on a busy machine")
     p.add_argument("--skip-correlation", action="store_true")
     p.add_argument("--json", type=Path, help="also write the results here")
     args = p.parse_args(argv)
     device = torch.device(args.device)
+    if args.threads:
+        torch.set_num_threads(args.threads)
     torch.manual_seed(0)
 
     floor = dense_conv_gflops(device, DTYPES[args.dtype] or torch.float32)

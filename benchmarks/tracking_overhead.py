@@ -37,7 +37,8 @@ def run_once(root: Path, work: Path, args, tracker: Tracker | None) -> float:
     cfg = get_kind("train").Config.model_validate({
         "data": "sf:train", "batch_size": 4, "crop": [128, 256],
         "rounds": [{"weights": [1, 0.5, 0.25, 0, 0, 0, 0], "iterations": args.iterations}],
-        "runtime": {"num_workers": 1, "log_every": args.log_every, "checkpoint_every": 10**6, "progress": False},
+        "runtime": {"num_workers": 1, "log_every": args.log_every, "checkpoint_every": 10**6, "progress": False,
+                    "threads": args.threads},
     })  # fmt: skip
     cls = TrackedContext if tracker else LocalContext
     ctx = cls("bench", cfg, ModelConfig(arch="esnet", width=args.width), work, {"sf": lambda s: SceneFlow(root, s)})
@@ -58,6 +59,9 @@ def main() -> None:
     p.add_argument("--log-every", type=int, default=1, help="1 = the worst case: a log call every step")
     p.add_argument("--width", type=float, default=0.25)
     p.add_argument("--repeats", type=int, default=2)
+    p.add_argument(
+        "--threads", type=int, default=0, help="torch threads (0 = default); 1 is steadier on a busy machine"
+    )
     args = p.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
