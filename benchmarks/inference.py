@@ -106,7 +106,7 @@ def main(argv=None) -> dict:
     p.add_argument("--dtype", choices=sorted(DTYPES), default="fp32")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--warmup", type=int, default=2)
-    p.add_argument("--threads", type=int, default=0, help="torch threads (0 = default); 1 is steadier on a busy machine")
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0 = default)")
     p.add_argument("--skip-correlation", action="store_true")
     p.add_argument("--json", type=Path, help="also write the results here")
     args = p.parse_args(argv)
