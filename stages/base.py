@@ -65,9 +65,6 @@ class StageKind(Protocol):
     Config: ClassVar[type[StageConfig]]
     trains: ClassVar[bool]  # produces weights (and so a checkpoint the next stage can start from)
 
-    def data_refs(self, config: StageConfig) -> list[DataRef]:
-        """Datasets the stage reads, so the orchestrator can check them before anything runs."""
-
     def run(self, ctx: StageContext) -> StageResult: ...
 
 

@@ -16,7 +16,6 @@ from esnet.models import build_model, load_model
 from esnet.visualize import colorize_disparity, error_map, gray, panel
 
 from .base import StageContext, StageResult, StageStopped, register
-from .config import DataRef
 from .evaluation import PairResult, predictions, score
 from .kinds_config import (
     BenchmarkConfig,
@@ -29,10 +28,6 @@ from .runtime import set_up
 from .training import run_training
 
 
-def _refs(config) -> list[DataRef]:
-    return [r for r in (getattr(config, "data", None), getattr(config, "val", None)) if r is not None]
-
-
 @register
 class Train:
     """Supervised multi-round training (multi-scale smooth L1, per-round weights)."""
@@ -40,9 +35,6 @@ class Train:
     name = "train"
     Config = TrainConfig
     trains = True
-
-    def data_refs(self, config) -> list[DataRef]:
-        return _refs(config)
 
     def run(self, ctx: StageContext) -> StageResult:
         cfg = ctx.config
@@ -73,9 +65,6 @@ class Pretrain:
     name = "pretrain"
     Config = PretrainConfig
     trains = True
-
-    def data_refs(self, config) -> list[DataRef]:
-        return _refs(config)
 
     def run(self, ctx: StageContext) -> StageResult:
         cfg = ctx.config
@@ -126,9 +115,6 @@ class Evaluate:
     Config = EvaluateConfig
     trains = False
 
-    def data_refs(self, config) -> list[DataRef]:
-        return _refs(config)
-
     def run(self, ctx: StageContext) -> StageResult:
         cfg = ctx.config
         started = time.perf_counter()
@@ -157,9 +143,6 @@ class Benchmark:
     name = "benchmark"
     Config = BenchmarkConfig
     trains = False
-
-    def data_refs(self, config) -> list[DataRef]:
-        return []
 
     def run(self, ctx: StageContext) -> StageResult:
         cfg: BenchmarkConfig = ctx.config
