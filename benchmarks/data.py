@@ -13,8 +13,8 @@ jitter, ImageNet normalisation). Reported:
   worker count (stages.config.Runtime().num_workers): samples/s after the first batch, and the start-up time;
 - per width: an ESNet training step (forward, supervised loss, backward, Adam amsgrad step) on a fixed batch, in
   ms per sample, and `data / step` = (load + augment per sample in one process) / (step per sample);
-- per width: the same steps fed by the real loader with the default worker count, and the share of the loop
-  spent waiting for the next batch (0 = data is never the bottleneck).
+- per width: the same steps fed by the real loader with the default worker count and with none: ms per sample
+  and the share of the loop spent waiting for the next batch (0 = data never stalls the step).
 
 The training steps run under stages.runtime.set_up, so the same determinism switches as a real stage apply.
 """
@@ -120,8 +120,8 @@ def _step_fn(width: float, device: torch.device):
     return step
 
 
-def time_steps(data: Augmented, width: float, batch: int, steps: int, warmup: int, workers: int, device) -> dict:
-    """Training step ms per sample on a fixed real batch, then `steps` steps fed by the loader with `workers`."""
+def time_steps(data: Augmented, width: float, batch: int, steps: int, warmup: int, fed_workers, device) -> dict:
+    """Training step ms per sample on a fixed real batch, then `steps` steps fed by the loader per worker count."""
     step = _step_fn(width, device)
     fixed = collate([data[(i % len(data), derive_seed(1, i))] for i in range(batch)])
     for _ in range(warmup):
@@ -132,8 +132,23 @@ def time_steps(data: Augmented, width: float, batch: int, steps: int, warmup: in
         step(fixed)
         times.append(time.perf_counter() - t0)
     step_ms = statistics.median(times) * 1e3
+    fed = [time_fed(step, data, batch, steps, w) for w in fed_workers]
+    return {
+        "width": width,
+        "batch": batch,
+        "step_ms": step_ms,
+        "step_ms_per_sample": step_ms / batch,
+        "step_times_s": times,
+        "fed": fed,
+    }
 
-    # Fed by the real loader: waits after the first batch (which pays the worker start-up) show a data bottleneck.
+
+def time_fed(step, data: Augmented, batch: int, steps: int, workers: int) -> dict:
+    """`steps` training steps fed by stages.batches.loader: ms per sample and the share spent waiting for data.
+
+    The first batch (worker start-up) is not timed; a wait share near 0 means data never stalls the loop, and the
+    ms per sample against the fixed-batch step shows what loading costs the step (CPU shared with the workers).
+    """
     plan = Plan(seed=0, round=0, n=len(data), batch_size=batch, total=steps + 1)
     it = iter(loader(data, plan, 0, workers))
     step(next(it))
@@ -145,14 +160,9 @@ def time_steps(data: Augmented, width: float, batch: int, steps: int, warmup: in
         step(b)
         wait, compute = wait + t1 - t0, compute + time.perf_counter() - t1
     return {
-        "width": width,
-        "batch": batch,
-        "step_ms": step_ms,
-        "step_ms_per_sample": step_ms / batch,
-        "step_times_s": times,
-        "fed_workers": workers,
-        "fed_wait_share": wait / (wait + compute),
-        "fed_ms_per_sample": (wait + compute) / steps / batch * 1e3,
+        "workers": workers,
+        "ms_per_sample": (wait + compute) / steps / batch * 1e3,
+        "wait_share": wait / (wait + compute),
     }
 
 
@@ -168,6 +178,7 @@ def main(argv=None) -> dict:
     p.add_argument("--workers", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--steps", type=int, default=3, help="timed training steps per width (after --warmup)")
     p.add_argument("--warmup", type=int, default=2)
+    p.add_argument("--fed-workers", type=int, nargs="+", help="worker counts of the fed steps (default: default, 0)")
     p.add_argument("--root", type=Path, help="synthetic Scene Flow folder (created or reused); default a temp dir")
     p.add_argument("--json", type=Path, help="also write the results here")
     args = p.parse_args(argv)
@@ -218,19 +229,19 @@ def main(argv=None) -> dict:
         print(f"  {w} workers: {r['samples_per_s']:6.1f} samples/s, first batch after {r['startup_s']:.2f} s{mark}")
 
     results["steps"] = []
-    print(f"\nESNet training step at {crop} (fed run: default {default_workers} workers):")
-    print(
-        f"{'width':>6} {'batch':>5} {'step ms':>9} {'ms/sample':>9} {'data/step':>9} {'fed ms/sample':>13} "
-        f"{'data wait':>9}"
-    )
+    fed_workers = list(dict.fromkeys(args.fed_workers or [default_workers, 0]))
+    print(f"\nESNet training step at {crop}; fed = the same steps fed by the loader, ms per sample (data wait share):")
+    head = " ".join(f"{f'fed {w} workers':>20}" for w in fed_workers)
+    print(f"{'width':>6} {'batch':>5} {'step ms':>9} {'ms/sample':>9} {'data/step':>9} {head}")
     for width, batch in zip(args.width, batches, strict=True):
-        r = time_steps(data, width, batch, args.steps, args.warmup, default_workers, device)
+        r = time_steps(data, width, batch, args.steps, args.warmup, fed_workers, device)
         r["data_over_step"] = one["load_augment_ms"] / r["step_ms_per_sample"]
         r["load"] = load_average()
         results["steps"].append(r)
+        fed = " ".join(f"{f['ms_per_sample']:>12.0f} ({f['wait_share']:>4.1%})" for f in r["fed"])
         print(
             f"{width:>6g} {batch:>5} {r['step_ms']:>9.0f} {r['step_ms_per_sample']:>9.0f} "
-            f"{r['data_over_step']:>9.1%} {r['fed_ms_per_sample']:>13.0f} {r['fed_wait_share']:>9.1%}"
+            f"{r['data_over_step']:>9.1%} {fed}"
         )
     results["load_after"] = load_average()
     print(f"\nload average after: {results['load_after']}")
