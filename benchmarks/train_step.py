@@ -14,7 +14,8 @@ iteration `warmup + iterations` (the stage through its per-iteration should_stop
 and checkpointing), so set-up, worker start-up, the end-of-round checkpoint and the final save are outside the
 window; the stage's set-up and wind-down are reported separately. The pairs are listed enough times over that one
 epoch outlasts the run, as on the real Scene Flow (2,215 iterations per epoch at batch 16), so no end-of-epoch
-checkpoint falls in the window; the cost of one checkpoint is measured on its own. The runs are interleaved
+checkpoint falls in the window (--real-epochs lets them in, as on a small world); the cost of one checkpoint is
+measured on its own. The runs are interleaved
 (bare, stage..., then the reverse order) because this machine is shared and noisy; overhead = median over repeats of
 stage time / bare time - 1.
 """
@@ -103,9 +104,8 @@ def bare_run(raw, args) -> list[float]:
     return stamps
 
 
-def stage_run(raw, args, checkpoint_every: int, work: Path) -> tuple[list[float], float, float]:
-    """The real `train` stage; returns per-iteration stamps and the stage's start and end times."""
-    total = len(raw) // args.batch
+def stage_run(raw, total: int, args, checkpoint_every: int, work: Path) -> tuple[list[float], float, float]:
+    """The real `train` stage for `total` iterations; returns per-iteration stamps and its start and end times."""
     cfg = get_kind("train").Config.model_validate(
         {
             "data": "sf:train",
@@ -174,6 +174,13 @@ def main(argv=None) -> dict:
     p.add_argument("--checkpoint-every", type=int, nargs="+", default=[100, 20])
     p.add_argument("--workers", type=int, default=Runtime().num_workers)
     p.add_argument("--pairs", type=int, default=16)
+    p.add_argument("--size", type=int, nargs=2, default=[960, 540], metavar=("W", "H"), help="synthetic image size")
+    p.add_argument(
+        "--real-epochs",
+        action="store_true",
+        help="give the stage the pairs as they are, so its end-of-epoch checkpoints (every pairs // batch "
+        "iterations) fall in the window, as on a small synthetic world; the bare loop never checkpoints",
+    )
     p.add_argument("--root", type=Path, help="synthetic Scene Flow folder (created or reused); default a temp dir")
     p.add_argument("--json", type=Path, help="also write the results here")
     args = p.parse_args(argv)
@@ -183,14 +190,18 @@ def main(argv=None) -> dict:
 
     tmp = tempfile.TemporaryDirectory(prefix="bench_train_")
     scratch = Path(tmp.name)
-    root = synthetic_sceneflow(args.root or scratch / "sf", args.pairs)
+    root = synthetic_sceneflow(args.root or scratch / "sf", args.pairs, size=tuple(args.size))
     total = args.warmup + args.iterations + 1  # the +1 keeps the end-of-round checkpoint out of the window
-    raw = Repeated(SceneFlow(root, "train"), total * args.batch)
+    pairs = SceneFlow(root, "train")
+    raw = Repeated(pairs, total * args.batch)
+    stage_data = pairs if args.real_epochs else raw
+    epoch = len(stage_data) // args.batch
     variants = ["bare"] + [f"stage_ckpt{c}" for c in args.checkpoint_every]
     print(f"machine: {machine()}")
     print(
         f"ESNet width {args.width}, batch {args.batch}, crop {args.crop[0]}x{args.crop[1]}, {args.workers} workers, "
-        f"{args.iterations} timed iterations after {args.warmup}; load average {load_average()}"
+        f"{args.iterations} timed iterations after {args.warmup}; {len(pairs)} pairs of {args.size[0]}x{args.size[1]}, "
+        f"the stage's epoch {epoch} iterations; load average {load_average()}"
     )
 
     runs: dict[str, list[dict]] = {v: [] for v in variants}
@@ -202,7 +213,7 @@ def main(argv=None) -> dict:
                 extra = {}
             else:
                 every = int(v.removeprefix("stage_ckpt"))
-                stamps, t0, t1 = stage_run(raw, args, every, scratch / f"{v}_{r}")
+                stamps, t0, t1 = stage_run(stage_data, total, args, every, scratch / f"{v}_{r}")
                 end = stamps[args.warmup + args.iterations - 1]
                 extra = {"setup_s": stamps[args.warmup - 1] - t0, "winddown_s": t1 - end}
             assert len(stamps) == total, (v, len(stamps), total)
