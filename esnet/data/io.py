@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import os
 import re
-import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+from esnet.fileio import atomic_write_bytes
 
 __all__ = [
     "DataError",
@@ -53,19 +54,8 @@ def _read_bytes(path: str | os.PathLike) -> bytes:
 
 
 def _atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    # Data files are regenerable: atomic (a killed writer leaves no half file) but not fsynced.
+    atomic_write_bytes(path, data, durable=False)
 
 
 def _decode(path: str | os.PathLike, flags: int) -> np.ndarray:
