@@ -74,13 +74,15 @@ def machine() -> str:
     )
 
 
-def dense_conv_gflops(device: torch.device, dtype: torch.dtype = torch.float32, repeats: int = 5) -> float:
-    """Best throughput (GFLOP/s) of a few large 3x3 convolutions: the machine's practical FLOP ceiling."""
+def dense_conv_gflops(device: torch.device, dtype: torch.dtype = torch.float32, repeats: int = 7) -> float:
+    """Best throughput (GFLOP/s) of a few large 3x3 convolutions in both memory layouts: the machine's practical
+    FLOP ceiling. Noisy machines under-report it, so callers measure it more than once and keep the best."""
     best = 0.0
     for c, h, w in [(256, 72, 120), (128, 144, 240), (512, 36, 60)]:
-        conv = torch.nn.Conv2d(c, c, 3, padding=1, bias=False).to(device, dtype)
-        x = torch.randn(1, c, h, w, device=device, dtype=dtype)
-        with torch.no_grad():
-            ms = median_ms(lambda conv=conv, x=x: conv(x), device, repeats)
-        best = max(best, 2 * c * c * 9 * h * w / (ms * 1e6))
+        for layout in (torch.contiguous_format, torch.channels_last):
+            conv = torch.nn.Conv2d(c, c, 3, padding=1, bias=False).to(device, dtype, memory_format=layout)
+            x = torch.randn(1, c, h, w, device=device, dtype=dtype).contiguous(memory_format=layout)
+            with torch.no_grad():
+                ms = median_ms(lambda conv=conv, x=x: conv(x), device, repeats)
+            best = max(best, 2 * c * c * 9 * h * w / (ms * 1e6))
     return best

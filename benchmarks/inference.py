@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
+import statistics
 import sys
 from contextlib import nullcontext
 from pathlib import Path
@@ -33,7 +35,7 @@ def count_flops(fn) -> int:
     return counter.get_total_flops()
 
 
-def bench_model(name, args, device, floor_gflops):
+def _model_case(name, args, device):
     model = build_model(name, width=args.width).to(device).eval()
     b, c, h, w = args.size
     left = torch.randn(b, c, h, w, device=device)
@@ -46,19 +48,46 @@ def bench_model(name, args, device, floor_gflops):
         with torch.no_grad(), autocast:
             return model(left, right)
 
-    flops = count_flops(forward)
-    ms = median_ms(forward, device, args.repeats, args.warmup)
-    peak = peak_memory_mib(forward, device)
-    floor_ms = flops / (floor_gflops * 1e6)
+    return model, forward
+
+
+def _footprint(name, args) -> dict:
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    model, forward = _model_case(name, args, device)
     return {
         "model": name,
         "params": sum(p.numel() for p in model.parameters()),
-        "gflops": flops / 1e9,
-        "ms": ms,
-        "floor_ms": floor_ms,
-        "ratio_to_floor": ms / floor_ms,
-        "peak_mib": peak,
+        "gflops": count_flops(forward) / 1e9,
+        "peak_mib": peak_memory_mib(forward, device),
     }
+
+
+def bench_models(args, device) -> list[dict]:
+    """Each model's FLOPs, median time and peak memory. The timed forwards go round-robin over the models, so a
+    slow spell of a noisy machine lands on all of them and the time ratios between models stay fair."""
+    # Memory first, each model alone in a fresh process: with the others resident, their weights would count.
+    with multiprocessing.get_context("spawn").Pool(1, maxtasksperchild=1) as pool:
+        rows = {name: pool.apply(_footprint, (name, args)) for name in args.models}
+    cases = {name: _model_case(name, args, device) for name in args.models}
+    for _, forward in cases.values():
+        for _ in range(args.warmup):
+            forward()
+    times = {name: [] for name in cases}
+    for _ in range(args.repeats):
+        for name, (_, forward) in cases.items():
+            times[name].append(median_ms(forward, device, repeats=1, warmup=0))
+    for name, row in rows.items():
+        row["ms"] = statistics.median(times[name])
+        row["ms_all"] = times[name]
+    return list(rows.values())
+
+
+def set_floor(row: dict, floor_gflops: float) -> dict:
+    row["floor_ms"] = row["gflops"] / floor_gflops * 1e3
+    row["ratio_to_floor"] = row["ms"] / row["floor_ms"]
+    return row
 
 
 def bench_correlation(device, floor_gflops, repeats):
@@ -115,11 +144,17 @@ def main(argv=None) -> dict:
         torch.set_num_threads(args.threads)
     torch.manual_seed(0)
 
-    floor = dense_conv_gflops(device, DTYPES[args.dtype] or torch.float32)
+    dtype = DTYPES[args.dtype] or torch.float32
+    before = dense_conv_gflops(device, dtype)
+    rows = bench_models(args, device)
+    after = dense_conv_gflops(device, dtype)
+    floor = max(before, after)  # the ceiling this machine showed at its best during the run
     print(f"machine: {machine()}; device {device}, {args.dtype} (the models run channels_last internally)")
-    print(f"dense 3x3 conv throughput: {floor:.0f} GFLOP/s (the FLOP floor below)")
-    results = {"machine": machine(), "args": vars(args) | {"json": str(args.json)}, "dense_gflops": floor}
-    rows = [bench_model(name, args, device, floor) for name in args.models]
+    print(f"dense 3x3 conv throughput: {floor:.0f} GFLOP/s (the FLOP floor below; {before:.0f} before the models, "
+          f"{after:.0f} after)")  # fmt: skip
+    results = {"machine": machine(), "args": vars(args) | {"json": str(args.json)}, "dense_gflops": floor,
+               "dense_gflops_before_after": [before, after]}  # fmt: skip
+    rows = [set_floor(r, floor) for r in rows]
     results["models"] = rows
     print(f"\nmodels at {'x'.join(map(str, args.size))}, width {args.width}:")
     print(f"{'model':<8} {'params':>11} {'GFLOPs':>8} {'ms':>9} {'floor ms':>9} {'ratio':>6} {'peak MiB':>9}")

@@ -153,14 +153,24 @@ def plan_cmd(pipelines, workspace, overrides, seeds):
     from .store import Workspace, workspace_path
 
     ws = Workspace(workspace_path(workspace))
+    earlier: dict[str, str] = {}  # key -> "pipeline:stage" that this same run computes first
+    counts: dict[str, int] = {}
     for spec in _load(pipelines, overrides, seeds):
         model = f"{spec.model.arch} x{spec.model.width}"
         click.echo(f"{spec.name}  seed {spec.seed}  schedule {spec.schedule}  model {model}")
         rows = [["stage", "kind", "from", "data", "key", "action"]]
         for p in plan(spec, ws if ws.exists else None, Datasets(None), strict_data=False):
-            action = _ACTIONS[p.state] + (f"  {p.note}" if p.note else "")
-            rows.append([p.name, p.kind, p.upstream or "-", p.data, p.key or "?", action])
+            action = _ACTIONS[p.state]
+            if p.state in ("run", "resume") and p.key in earlier:
+                action, p.note = "reuse", f"from {earlier[p.key]}, computed earlier in this run"
+            elif p.state in ("run", "resume", "unknown") and p.key:
+                earlier[p.key] = f"{spec.name}:{p.name}"
+            counts[action] = counts.get(action, 0) + 1
+            rows.append(
+                [p.name, p.kind, p.upstream or "-", p.data, p.key or "?", action + (f"  {p.note}" if p.note else "")]
+            )
         click.echo(_table(rows, indent="  "))
+    click.echo("in all: " + ", ".join(f"{n} {a}" for a, n in sorted(counts.items())))
 
 
 _STATUS_METRICS = ("epe", "d1_all", "mask_auc", "val_epe", "val_d1_all", "bench_ms", "steps")

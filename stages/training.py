@@ -175,8 +175,9 @@ def run_training(
                             logged["skipped_samples"] = skipped
                         ctx.log_metrics({f"train/{k}": v for k, v in logged.items()}, pos.step)
                         bar.set_postfix(round=r + 1, epoch=epoch + 1, loss=f"{logged.get('loss', float('nan')):.3f}")
-                    end_of_epoch = pos.iteration % plan.per_epoch == 0 or pos.iteration == plan.total
-                    if pos.step % rt.checkpoint_every == 0 or end_of_epoch:
+                    # Epoch ends are not save points: on small worlds they cost more than the training they
+                    # protect. The round's end is, so validation and the next round start from a saved state.
+                    if pos.step % rt.checkpoint_every == 0 or pos.iteration == plan.total:
                         checkpoint()
                     if _stop_requested(ctx, device):
                         checkpoint()

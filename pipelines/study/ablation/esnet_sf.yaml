@@ -1,0 +1,7 @@
+# Table II: ESNet on synthetic Scene Flow, supervised only.
+extends: ../base.yaml
+name: study_esnet_sf
+model: {arch: esnet}
+stages:
+  sf: {kind: train, data: "sf:train", preset: sceneflow, iterations_per_round: 25, batch_size: 4, crop: [128, 256]}
+  sf_test: {kind: evaluate, from: sf, data: "sf:test", visualize: 4}

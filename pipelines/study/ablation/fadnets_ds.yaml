@@ -1,0 +1,7 @@
+# Table II: FADNetS on synthetic DrivingStereo, supervised only.
+extends: ../base.yaml
+name: study_fadnets_ds
+model: {arch: fadnets}
+stages:
+  ds: {kind: train, data: "ds:train", preset: drivingstereo, iterations_per_round: 25, batch_size: 4, crop: [128, 256]}
+  ds_test: {kind: evaluate, from: ds, data: "ds:test", visualize: 4}

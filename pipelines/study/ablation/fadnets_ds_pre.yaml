@@ -1,0 +1,8 @@
+# Table II: FADNetS on synthetic DrivingStereo, after unsupervised pre-training on the same data.
+extends: ../base.yaml
+name: study_fadnets_ds_pre
+model: {arch: fadnets}
+stages:
+  ds_pre: {kind: pretrain, data: "ds:train", iterations: 80, batch_size: 4, crop: [128, 256]}
+  ds: {kind: train, from: ds_pre, data: "ds:train", preset: drivingstereo, iterations_per_round: 25, batch_size: 4, crop: [128, 256]}
+  ds_test: {kind: evaluate, from: ds, data: "ds:test", visualize: 4}

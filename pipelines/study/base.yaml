@@ -1,0 +1,12 @@
+# The study's world (docs/results.md): quarter-width models on synthetic Scene Flow, DrivingStereo and KITTI,
+# run with `--seed 0 --seed 1 --seed 2`. The seed moves initialisation and data order; the worlds stay fixed.
+# Every training stage of the same data and upstream has one config everywhere, so schedules share prefixes.
+experiment: study
+seed: 0
+model: {arch: esnet, width: 0.25}
+runtime: {num_workers: 1, log_every: 10, checkpoint_every: 50}
+datasets:
+  sf: {kind: sceneflow, synthetic: {pairs: 64, seed: 21, size: [384, 192], test_pairs: 16}}
+  ds: {kind: drivingstereo, synthetic: {pairs: 64, seed: 22, size: [384, 192], test_pairs: 16}}
+  # 200 pairs, so the authors' 20-image validation split exists; 180 remain for fine-tuning.
+  k: {kind: kitti2015, synthetic: {pairs: 200, seed: 23, size: [448, 192]}}

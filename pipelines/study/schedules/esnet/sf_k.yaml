@@ -1,0 +1,8 @@
+# Table III: ESNet, schedule SF+K, validated on synthetic KITTI's 20-image split.
+extends: ../../base.yaml
+name: study_esnet_sf_k
+model: {arch: esnet}
+stages:
+  sf: {kind: train, data: "sf:train", preset: sceneflow, iterations_per_round: 25, batch_size: 4, crop: [128, 256]}
+  k: {kind: finetune, from: sf, data: "k:train", iterations_per_round: 20, batch_size: 4, crop: [128, 256]}
+  k_val: {kind: evaluate, from: k, data: "k:val", visualize: 4}
