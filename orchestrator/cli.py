@@ -73,14 +73,14 @@ seed_option = click.option(
 
 
 def _load(paths, overrides, seeds):
-    """Every pipeline x seed, validated before anything is created."""
+    """Every pipeline x seed, validated before anything is created. Seed-major: a long study stopped early has
+    every schedule for its first seeds rather than every seed of its first schedules."""
     from .spec import load_pipeline
 
-    specs = []
-    for path in paths:
-        spec = load_pipeline(path, overrides)
-        specs.extend([spec.with_seed(s) for s in seeds] if seeds else [spec])
-    return specs
+    specs = [load_pipeline(path, overrides) for path in paths]
+    if not seeds:
+        return specs
+    return [spec.with_seed(s) for s in seeds for spec in specs]
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 110})

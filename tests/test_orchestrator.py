@@ -188,3 +188,18 @@ def test_plan_works_without_the_real_datasets(tmp_path):
     for stage in ("sf_pre", "sf", "ds", "k", "k_val"):
         assert f"\n  {stage} " in result.output
     assert not (tmp_path / "w").exists()
+
+
+def test_plan_of_several_pipelines_shows_what_they_share(tmp_path):
+    """Given together, the second pipeline's shared prefix is reused from the first, before anything exists."""
+    ws = tmp_path / "w"
+    result = CliRunner().invoke(main, ["plan", str(SMOKE_SF_K), str(SMOKE_SF_DS_K), "--workspace", str(ws)])
+    assert result.exit_code == 0, result.output
+    second = result.output.split("smoke_sf_ds_k")[1]
+    shared = [line for line in second.splitlines() if line.startswith("  sf ")]
+    assert len(shared) == 1 and "reuse  from smoke_sf_k:sf, computed earlier in this run" in shared[0], second
+    assert "reuse" not in result.output.split("smoke_sf_ds_k")[0]
+    last = result.output.strip().splitlines()[-1]
+    runs = sum(1 for line in result.output.splitlines() if line.rstrip().endswith("  run"))
+    assert last == f"in all: 1 reuse, {runs} run", last
+    assert not ws.exists()
