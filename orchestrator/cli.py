@@ -216,12 +216,18 @@ def status(pipelines, workspace, overrides, seeds, as_json):
 @workspace_option
 @click.option("--metric", "metrics", multiple=True, help="Metric column(s), e.g. eval/d1_all (default: all eval).")
 @click.option("--format", "fmt", type=click.Choice(["table", "markdown", "csv", "json"]), default="table")
+@click.option("--baseline", metavar="PIPELINE",
+              help="Add each row's difference from this pipeline (file or name) in the first metric, paired by "
+                   "seed: mean ± std over the seeds both ran.")  # fmt: skip
 @handles_errors
-def compare(pipelines, workspace, metrics, fmt):
+def compare(pipelines, workspace, metrics, fmt, baseline):
     """Compare schedules: one row per pipeline, final metrics as mean ± std over seeds, compute and reuse savings."""
     from .compare import compare_table
 
-    click.echo(compare_table(pipelines, workspace, metrics, fmt))
+    try:
+        click.echo(compare_table(pipelines, workspace, metrics, fmt, baseline))
+    except ValueError as exc:  # an unknown --baseline
+        _fail(EXIT_BAD_INPUT, str(exc))
 
 
 @main.command()

@@ -27,15 +27,17 @@ def rows_for(pipelines, workspace) -> tuple[list[dict], list[str]]:
         spec = load_pipeline(path)
         records = [r for r in ws.pipeline_records(spec.name) if r.get("status") == "FINISHED"] if ws.exists else []
         values: dict[str, list[float]] = {}
+        by_seed: dict[str, dict[int, float]] = {}
         for r in records:
             for k, v in r.get("metrics", {}).items():
                 values.setdefault(k, []).append(float(v))
+                by_seed.setdefault(k, {})[r["seed"]] = float(v)
         for k in values:
             if k not in metric_names and k.rpartition("/")[2] in HEADLINE:
                 metric_names.append(k)
         rows.append({
             "schedule": spec.schedule, "pipeline": spec.name, "model": spec.model.arch,
-            "seeds": sorted(r["seed"] for r in records), "values": values,
+            "seeds": sorted(r["seed"] for r in records), "values": values, "by_seed": by_seed,
         })  # fmt: skip
     return rows, sorted(metric_names, key=_headline_order)
 
@@ -53,9 +55,26 @@ def _cell(values: list[float], digits: int = 3) -> str:
     return f"{mean:.{digits}f}" + (f" ± {std:.{digits}f}" if std is not None else "")
 
 
-def compare_table(pipelines, workspace, metrics, fmt: str) -> str:
+def paired_differences(row: dict, base: dict, metric: str) -> list[float]:
+    """row - base for `metric`, seed by seed, over the seeds both have: the seed's share of the spread cancels."""
+    mine, theirs = row["by_seed"].get(metric, {}), base["by_seed"].get(metric, {})
+    return [mine[s] - theirs[s] for s in sorted(mine.keys() & theirs.keys())]
+
+
+def compare_table(pipelines, workspace, metrics, fmt: str, baseline: str | None = None) -> str:
+    """The comparison in `fmt`; with `baseline` (a pipeline file among `pipelines`, or its name), a column of
+    each row's paired difference from it in the first metric."""
     rows, names = rows_for(pipelines, workspace)
     names = list(metrics) or names
+    base = None
+    if baseline is not None:
+        from .spec import load_pipeline
+
+        wanted = load_pipeline(baseline).name if baseline.endswith((".yaml", ".yml")) else baseline
+        base = next((r for r in rows if r["pipeline"] == wanted), None)
+        if base is None:
+            raise ValueError(f"--baseline {baseline}: not among the compared pipelines; list its file too")
+    delta = f"Δ {names[0]} vs {base['pipeline']}" if base is not None and names else None
     if fmt == "json":
         out = []
         for r in rows:
@@ -63,13 +82,21 @@ def compare_table(pipelines, workspace, metrics, fmt: str) -> str:
             for k in [*names, "compute_s", "saved_by_reuse_s"]:
                 mean, std = _mean_std(r["values"].get(k, []))
                 entry[k] = {"mean": mean, "std": std, "n": len(r["values"].get(k, []))}
+            if delta:
+                diffs = paired_differences(r, base, names[0])
+                mean, std = _mean_std(diffs)
+                entry["delta"] = {"metric": names[0], "baseline": base["pipeline"], "mean": mean, "std": std,
+                                  "n": len(diffs)}  # fmt: skip
             out.append(entry)
         return json.dumps(out, indent=2)
-    header = ["schedule", "pipeline", "model", "seeds", *names, "compute s", "saved by reuse s"]
+    header = ["schedule", "pipeline", "model", "seeds", *names, *([delta] if delta else []), "compute s",
+              "saved by reuse s"]  # fmt: skip
     body = []
     for r in rows:
         cells = [r["schedule"], r["pipeline"], r["model"], str(len(r["seeds"]))]
         cells += [_cell(r["values"].get(k, [])) for k in names]
+        if delta:
+            cells.append("baseline" if r is base else _cell(paired_differences(r, base, names[0])))
         cells += [_cell(r["values"].get("compute_s", []), 1), _cell(r["values"].get("saved_by_reuse_s", []), 1)]
         body.append(cells)
     if fmt == "csv":

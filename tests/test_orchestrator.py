@@ -203,3 +203,25 @@ def test_plan_of_several_pipelines_shows_what_they_share(tmp_path):
     runs = sum(1 for line in result.output.splitlines() if line.rstrip().endswith("  run"))
     assert last == f"in all: 1 reuse, {runs} run", last
     assert not ws.exists()
+
+
+def test_compare_baseline_pairs_the_seeds(tmp_path):
+    """Δ is computed seed by seed over the seeds both pipelines ran (hand-computed here), not from the means."""
+    from orchestrator.store import Workspace
+
+    ws = Workspace(tmp_path / "w").create()
+    base = {0: 10.0, 1: 14.0, 2: 12.0}
+    other = {0: 9.0, 1: 13.5, 3: 1.0}  # seed 3 has no partner; seed 2 is missing here
+    for name, values in (("smoke_sf_k", base), ("smoke_sf_ds_k", other)):
+        for seed, v in values.items():
+            ws.write_pipeline_record(name, seed, {"status": "FINISHED", "seed": seed, "metrics": {"eval/epe": v}})
+    args = ["compare", str(SMOKE_SF_K), str(SMOKE_SF_DS_K), "--workspace", str(ws.root), "--metric", "eval/epe"]
+    data = json.loads(CliRunner().invoke(main, [*args, "--baseline", str(SMOKE_SF_K), "--format", "json"]).output)
+    delta = {d["pipeline"]: d["delta"] for d in data}
+    assert delta["smoke_sf_ds_k"]["n"] == 2 and delta["smoke_sf_ds_k"]["mean"] == pytest.approx(-0.75)
+    assert delta["smoke_sf_ds_k"]["std"] == pytest.approx(0.3535534, rel=1e-6)  # stdev of (-1.0, -0.5)
+    assert delta["smoke_sf_k"]["mean"] == 0.0
+    table = CliRunner().invoke(main, [*args, "--baseline", "smoke_sf_k"]).output
+    assert "Δ eval/epe vs smoke_sf_k" in table and "baseline" in table and "-0.750 ± 0.354" in table
+    bad = CliRunner().invoke(main, [*args, "--baseline", "nope"])
+    assert bad.exit_code == 2 and "--baseline nope: not among the compared pipelines" in bad.output
