@@ -105,12 +105,23 @@ def compare_table(pipelines, workspace, metrics, fmt: str, baseline: str | None 
         w.writerow(header)
         w.writerows(body)
         return buf.getvalue().rstrip("\n")
+    footer = totals_line(rows)
     if fmt == "markdown":
         lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
         lines += ["| " + " | ".join(c) + " |" for c in body]
-        return "\n".join(lines)
+        return "\n".join(lines) + f"\n\n{footer}"
     from .cli import _table
 
     missing = [r["pipeline"] for r in rows if not r["seeds"]]
     note = f"\n(no finished run yet for: {', '.join(missing)})" if missing else ""
-    return _table([header, *body]) + note
+    return _table([header, *body]) + f"\n{footer}" + note
+
+
+def totals_line(rows: list[dict]) -> str:
+    """Compute over every pipeline run shown. Each stage's time is counted once, in the run that computed it;
+    the saving is what the reusing runs would have spent computing those stages again."""
+    runs = sum(len(r["seeds"]) for r in rows)
+    spent = sum(sum(r["values"].get("compute_s", [])) for r in rows)
+    saved = sum(sum(r["values"].get("saved_by_reuse_s", [])) for r in rows)
+    share = f" ({100 * saved / (spent + saved):.0f} % of running each alone)" if spent + saved > 0 else ""
+    return f"in all: {runs} pipeline runs, compute spent {spent:.1f} s, saved by reuse {saved:.1f} s{share}"

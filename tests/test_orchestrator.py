@@ -214,7 +214,8 @@ def test_compare_baseline_pairs_the_seeds(tmp_path):
     other = {0: 9.0, 1: 13.5, 3: 1.0}  # seed 3 has no partner; seed 2 is missing here
     for name, values in (("smoke_sf_k", base), ("smoke_sf_ds_k", other)):
         for seed, v in values.items():
-            ws.write_pipeline_record(name, seed, {"status": "FINISHED", "seed": seed, "metrics": {"eval/epe": v}})
+            metrics = {"eval/epe": v, "compute_s": 10.0, "saved_by_reuse_s": 2.5 if name == "smoke_sf_ds_k" else 0.0}
+            ws.write_pipeline_record(name, seed, {"status": "FINISHED", "seed": seed, "metrics": metrics})
     args = ["compare", str(SMOKE_SF_K), str(SMOKE_SF_DS_K), "--workspace", str(ws.root), "--metric", "eval/epe"]
     data = json.loads(CliRunner().invoke(main, [*args, "--baseline", str(SMOKE_SF_K), "--format", "json"]).output)
     delta = {d["pipeline"]: d["delta"] for d in data}
@@ -223,5 +224,9 @@ def test_compare_baseline_pairs_the_seeds(tmp_path):
     assert delta["smoke_sf_k"]["mean"] == 0.0
     table = CliRunner().invoke(main, [*args, "--baseline", "smoke_sf_k"]).output
     assert "Δ eval/epe vs smoke_sf_k" in table and "baseline" in table and "-0.750 ± 0.354" in table
+    # 6 runs at 10 s each; 3 of them saved 2.5 s each: 7.5 / (60 + 7.5) = 11 %
+    assert table.strip().splitlines()[-1] == (
+        "in all: 6 pipeline runs, compute spent 60.0 s, saved by reuse 7.5 s (11 % of running each alone)"
+    )
     bad = CliRunner().invoke(main, [*args, "--baseline", "nope"])
     assert bad.exit_code == 2 and "--baseline nope: not among the compared pipelines" in bad.output
