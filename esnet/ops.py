@@ -464,7 +464,12 @@ def warp(x: Tensor, disparity: Tensor, padding: str = "border") -> Tensor:
             f"warp: expected disparity of shape {(B, 1, H, W)} for x {tuple(x.shape)}, got {tuple(disparity.shape)}"
         )
     xs, ys = _pixel_grid(B, H, W, disparity)
-    return _sample(x, xs - disparity[:, 0], ys, padding)
+    out = _sample(x, xs - disparity[:, 0], ys, padding)
+    if x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous():
+        # grid_sample answers in NCHW; the FMM then multiplies it with channels_last features 6 times, and a
+        # mixed-layout product reads one side across strides. One copy back is cheaper than those strided reads.
+        out = out.contiguous(memory_format=torch.channels_last)
+    return out
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -31,6 +31,9 @@ def test_correlation_warp_and_deform_nhwc_equal_nchw():
     torch.testing.assert_close(correlation(nhwc(left), nhwc(right), 6), correlation(left, right, 6))
     disp = torch.rand(1, 1, 6, 20) * 5
     torch.testing.assert_close(warp(nhwc(left), disp), warp(left, disp))
+    # It keeps the layout it was given: the FMM multiplies the warped map with channels_last features.
+    assert warp(nhwc(left), disp).is_contiguous(memory_format=torch.channels_last)
+    assert warp(left, disp).is_contiguous()
     weight = torch.randn(8, 8, 3, 3)
     offsets = disparity_offsets(disp)
     torch.testing.assert_close(
