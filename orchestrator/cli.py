@@ -59,9 +59,14 @@ def handles_errors(fn):
     return wrapper
 
 
+def _workspace_default(ctx: click.Context, _param, value: Path | None) -> Path | None:
+    """A command's own --workspace, else the one given before the command (`orchestrate -w DIR run ...`)."""
+    return value if value is not None else (ctx.find_root().obj or {}).get("workspace")
+
+
 workspace_option = click.option(
     "--workspace", "-w", type=click.Path(file_okay=False, path_type=Path), default=None,
-    help="Workspace folder (default: $ORCHESTRATE_WORKSPACE, else ./runs).",
+    callback=_workspace_default, help="Workspace folder (default: $ORCHESTRATE_WORKSPACE, else ./runs).",
 )  # fmt: skip
 set_option = click.option(
     "--set", "overrides", multiple=True, metavar="KEY.PATH=VALUE",
@@ -85,7 +90,10 @@ def _load(paths, overrides, seeds):
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 110})
 @click.version_option(__version__, prog_name="orchestrate")
-def main() -> None:
+@click.option("--workspace", "-w", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Workspace folder for the command that follows (it may also take --workspace itself).")  # fmt: skip
+@click.pass_context
+def main(ctx: click.Context, workspace: Path | None) -> None:
     """Train ESNet stereo networks through dataset schedules declared in YAML, tracked in MLflow.
 
     Typical use: `orchestrate plan pipelines/sf_ds_k.yaml`, `orchestrate run pipelines/sf_ds_k.yaml`, then
@@ -93,6 +101,7 @@ def main() -> None:
     """
     import logging
 
+    ctx.obj = {"workspace": workspace}
     for name in ("mlflow", "alembic"):  # their INFO lines (store migrations) are noise on a terminal
         logging.getLogger(name).setLevel(logging.WARNING)
 

@@ -228,5 +228,8 @@ def test_compare_baseline_pairs_the_seeds(tmp_path):
     assert table.strip().splitlines()[-1] == (
         "in all: 6 pipeline runs, compute spent 60.0 s, saved by reuse 7.5 s (11 % of running each alone)"
     )
+    # The workspace may also come before the command, as with most CLIs.
+    before = ["-w", str(ws.root), "compare", str(SMOKE_SF_K), str(SMOKE_SF_DS_K), "--metric", "eval/epe"]
+    assert CliRunner().invoke(main, [*before, "--baseline", "smoke_sf_k"]).output == table
     bad = CliRunner().invoke(main, [*args, "--baseline", "nope"])
     assert bad.exit_code == 2 and "--baseline nope: not among the compared pipelines" in bad.output
