@@ -60,6 +60,9 @@ def panel(tiles: list[np.ndarray], labels: list[str] | None = None) -> np.ndarra
     for i, t in enumerate(tiles):
         t = np.ascontiguousarray(t)
         if labels:
-            cv2.putText(t, labels[i], (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+            # White on a dark box: readable on any tile, the white of a mask included.
+            (w, h), base = cv2.getTextSize(labels[i], cv2.FONT_HERSHEY_SIMPLEX, 0.5, 1)
+            cv2.rectangle(t, (2, 2), (10 + w, 10 + h + base), (0, 0, 0), thickness=-1)
+            cv2.putText(t, labels[i], (6, 6 + h), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
         rows.append(t)
     return np.concatenate(rows, axis=0)

@@ -245,13 +245,15 @@ def compare(pipelines, workspace, metrics, fmt, baseline):
               help="kind: sceneflow, drivingstereo, kitti2015 or middlebury2014.")  # fmt: skip
 @click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path), help="Write metrics and pairs.")
 @click.option("--save-predictions", type=click.Path(file_okay=False, path_type=Path), help="One PFM per pair.")
+@click.option("--visualize", type=click.Path(file_okay=False, path_type=Path),
+              help="One PNG per pair: prediction, truth, error; esnet_m's learned vs true occlusion.")  # fmt: skip
 @click.option("--max-pairs", type=click.IntRange(1), default=None)
 @handles_errors
-def evaluate(checkpoint, data, json_out, save_predictions, max_pairs):
+def evaluate(checkpoint, data, json_out, save_predictions, visualize, max_pairs):
     """Score a checkpoint on a dataset with the KITTI devkit metrics (pooled over pairs)."""
     from .evaluate import evaluate_checkpoint
 
-    report = evaluate_checkpoint(checkpoint, data, save_predictions, max_pairs)
+    report = evaluate_checkpoint(checkpoint, data, save_predictions, max_pairs, visualize)
     for k, v in report["metrics"].items():
         click.echo(f"{k:>24}  {v:.4f}")
     if json_out:

@@ -124,4 +124,5 @@ def totals_line(rows: list[dict]) -> str:
     spent = sum(sum(r["values"].get("compute_s", [])) for r in rows)
     saved = sum(sum(r["values"].get("saved_by_reuse_s", [])) for r in rows)
     share = f" ({100 * saved / (spent + saved):.0f} % of running each alone)" if spent + saved > 0 else ""
-    return f"in all: {runs} pipeline run{'' if runs == 1 else 's'}, compute spent {spent:.1f} s, saved by reuse {saved:.1f} s{share}"
+    plural = "" if runs == 1 else "s"
+    return f"in all: {runs} pipeline run{plural}, compute spent {spent:.1f} s, saved by reuse {saved:.1f} s{share}"

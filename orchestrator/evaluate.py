@@ -10,7 +10,7 @@ import torch
 from esnet.data import DataError, build_dataset, normalize, read_image, write_disparity_png, write_pfm
 from esnet.metrics import DisparityMetrics
 from esnet.models import load_model, predict
-from stages.evaluation import predictions, score
+from stages.evaluation import predictions, score, visualize_pair
 
 KINDS = ("sceneflow", "drivingstereo", "kitti2015", "middlebury2014")
 
@@ -27,14 +27,18 @@ def parse_data(text: str) -> tuple[str, Path, str | None]:
     return kind, Path(root), split
 
 
-def evaluate_checkpoint(checkpoint: Path, data: str, save_predictions: Path | None, max_pairs: int | None) -> dict:
+def evaluate_checkpoint(
+    checkpoint: Path, data: str, save_predictions: Path | None, max_pairs: int | None, visualize: Path | None = None
+) -> dict:
     kind, root, split = parse_data(data)
     dataset = build_dataset(kind, root, split)
     model = load_model(checkpoint)
     device = torch.device("cpu")
     pairs, results = [], []
-    for r in predictions(model, dataset, device, max_pairs):
+    for i, r in enumerate(predictions(model, dataset, device, max_pairs)):
         results.append(r)
+        if visualize is not None:
+            visualize_pair(r, visualize, i)
         entry = {"id": r.sample["id"]}
         if "disparity" in r.sample:
             m = DisparityMetrics()

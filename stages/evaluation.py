@@ -2,16 +2,19 @@
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 
-from esnet.data import EvalTransform
+from esnet.data import EvalTransform, write_image
 from esnet.metrics import DisparityMetrics, occlusion_mask_quality
 from esnet.models import StereoNet, fold_batchnorm, predict
+from esnet.visualize import colorize_disparity, error_map, gray, panel
 
 
 @dataclass
@@ -58,3 +61,29 @@ def score(results, max_disp: float | None = None) -> dict[str, float]:
 def validate(model: nn.Module, dataset, device: torch.device, max_pairs: int | None = None) -> dict[str, float]:
     """Metrics of `model` on `dataset` (eval mode, no gradients; the train/eval mode is restored)."""
     return score(predictions(model, dataset, device, max_pairs))
+
+
+def _safe(sample_id: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", sample_id).strip("_")[:80]
+
+
+def visualize_pair(r: PairResult, folder: Path, index: int) -> Path:
+    """One PNG panel for a pair: left view, prediction, truth and error (with ground truth), ESNet-M's learned
+    occlusion next to the true one (where the data has it). Named by index and sample id."""
+    s = r.sample
+    gt = s.get("disparity")
+    max_disp = float(gt[s["valid"]].max()) if gt is not None and s["valid"].any() else None
+    tiles = [s["left"], colorize_disparity(r.disparity, max_disp)]
+    labels = ["left", "prediction"]
+    if gt is not None:
+        tiles += [colorize_disparity(gt, max_disp, s["valid"]), error_map(r.disparity, gt, s["valid"])]
+        labels += ["ground truth", "error (KITTI devkit colours)"]
+    if r.visibility is not None:
+        tiles.append(gray(1.0 - r.visibility))
+        labels.append("learned occlusion (1 - mask)")
+        if "occlusion" in s:
+            tiles.append(gray(s["occlusion"]))
+            labels.append("true occlusion")
+    path = folder / f"{index:03d}_{_safe(s['id'])}.png"
+    write_image(path, panel(tiles, labels))
+    return path

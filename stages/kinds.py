@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import re
 import time
 from contextlib import nullcontext
 from pathlib import Path
@@ -10,13 +9,11 @@ from pathlib import Path
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from esnet.data import write_image
 from esnet.losses import UnsupervisedLossConfig, supervised_loss, unsupervised_loss
 from esnet.models import build_model, load_model
-from esnet.visualize import colorize_disparity, error_map, gray, panel
 
 from .base import StageContext, StageResult, StageStopped, register
-from .evaluation import PairResult, predictions, score
+from .evaluation import predictions, score, visualize_pair
 from .kinds_config import (
     BenchmarkConfig,
     EvaluateConfig,
@@ -83,30 +80,6 @@ def _model_for(ctx: StageContext, device: torch.device):
     return build_model(ctx.model.arch, ctx.model.width, ctx.model.max_disp).to(device)
 
 
-def _safe(sample_id: str) -> str:
-    return re.sub(r"[^A-Za-z0-9_.-]+", "_", sample_id).strip("_")[:80]
-
-
-def _visualize(r: PairResult, folder: Path, index: int) -> Path:
-    s = r.sample
-    gt = s.get("disparity")
-    max_disp = float(gt[s["valid"]].max()) if gt is not None and s["valid"].any() else None
-    tiles = [s["left"], colorize_disparity(r.disparity, max_disp)]
-    labels = ["left", "prediction"]
-    if gt is not None:
-        tiles += [colorize_disparity(gt, max_disp, s["valid"]), error_map(r.disparity, gt, s["valid"])]
-        labels += ["ground truth", "error (KITTI devkit colours)"]
-    if r.visibility is not None:
-        tiles.append(gray(1.0 - r.visibility))
-        labels.append("learned occlusion (1 - mask)")
-        if "occlusion" in s:
-            tiles.append(gray(s["occlusion"]))
-            labels.append("true occlusion")
-    path = folder / f"{index:03d}_{_safe(s['id'])}.png"
-    write_image(path, panel(tiles, labels))
-    return path
-
-
 @register
 class Evaluate:
     """KITTI-devkit metrics over a dataset split, a few visualisations, and ESNet-M's mask quality."""
@@ -128,7 +101,7 @@ class Evaluate:
                 if ctx.should_stop():  # nothing to checkpoint: a continued run evaluates again from the first pair
                     raise StageStopped(f"stage {ctx.name} stopped after {i} pairs")
                 if i < cfg.visualize and ctx.rank == 0:
-                    artifacts.append(_visualize(r, folder, i))
+                    artifacts.append(visualize_pair(r, folder, i))
                 yield r
 
         metrics = score(with_pictures(predictions(model, ctx.dataset(cfg.data), device, cfg.max_pairs)))

@@ -233,3 +233,29 @@ def test_compare_baseline_pairs_the_seeds(tmp_path):
     assert CliRunner().invoke(main, [*before, "--baseline", "smoke_sf_k"]).output == table
     bad = CliRunner().invoke(main, [*args, "--baseline", "nope"])
     assert bad.exit_code == 2 and "--baseline nope: not among the compared pipelines" in bad.output
+
+
+def test_cli_evaluate_scores_a_checkpoint_and_writes_what_was_asked(tmp_path, sf_root):
+    """`orchestrate evaluate` agrees with the evaluate stage's scoring and writes predictions and panels."""
+    import cv2
+
+    from esnet.data import read_pfm
+    from esnet.models import build_model, save_model
+
+    torch.manual_seed(0)
+    ckpt = save_model(build_model("esnet_m", width=0.0625), tmp_path / "m.pt", stage="t", seed=0, steps=0)
+    out = tmp_path / "report.json"
+    args = ["evaluate", "--checkpoint", str(ckpt), "--data", f"sceneflow={sf_root}:test", "--max-pairs", "2",
+            "--json", str(out), "--save-predictions", str(tmp_path / "pfm"), "--visualize", str(tmp_path / "png")]  # fmt: skip
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 0, result.output
+    report = json.loads(out.read_text())
+    assert len(report["pairs"]) == 2 and {"epe", "d1_all", "mask_auc", "mask_iou"} <= report["metrics"].keys()
+    # pooled over the two pairs of equal size: the mean of the per-pair EPEs
+    assert report["metrics"]["epe"] == pytest.approx(sum(p["epe"] for p in report["pairs"]) / 2, rel=1e-6)
+    pfms = sorted((tmp_path / "pfm").rglob("*.pfm"))  # named by sample id, which may hold folders
+    pngs = sorted((tmp_path / "png").glob("*.png"))
+    assert len(pfms) == 2 and len(pngs) == 2
+    first = read_pfm(pfms[0])
+    panel = cv2.imread(str(pngs[0]))
+    assert panel.shape[1] == first.shape[1] and panel.shape[0] == 6 * first.shape[0]  # 6 tiles for esnet_m + truth
