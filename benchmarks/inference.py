@@ -23,7 +23,7 @@ from torch.utils.flop_counter import FlopCounterMode
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import dense_conv_gflops, machine, median_ms, peak_memory_mib  # noqa: E402
 
-from esnet.models import build_model, fold_batchnorm  # noqa: E402
+from esnet.models import build_model  # noqa: E402
 from esnet.ops import correlation, correlation_loop  # noqa: E402
 
 DTYPES = {"fp32": None, "bf16": torch.bfloat16}
@@ -37,8 +37,6 @@ def count_flops(fn) -> int:
 
 def _model_case(name, args, device):
     model = build_model(name, width=args.width).to(device).eval()
-    if args.fold_bn:
-        model = fold_batchnorm(model)
     b, c, h, w = args.size
     left = torch.randn(b, c, h, w, device=device)
     right = torch.randn(b, c, h, w, device=device)
@@ -138,7 +136,6 @@ def main(argv=None) -> dict:
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--threads", type=int, default=0, help="torch threads (0 = default)")
-    p.add_argument("--fold-bn", action="store_true", help="time the BatchNorm-folded copy that evaluation uses")
     p.add_argument("--skip-correlation", action="store_true")
     p.add_argument("--json", type=Path, help="also write the results here")
     args = p.parse_args(argv)
@@ -159,8 +156,7 @@ def main(argv=None) -> dict:
                "dense_gflops_before_after": [before, after]}  # fmt: skip
     rows = [set_floor(r, floor) for r in rows]
     results["models"] = rows
-    folded = ", BatchNorm folded" if args.fold_bn else ""
-    print(f"\nmodels at {'x'.join(map(str, args.size))}, width {args.width}{folded}:")
+    print(f"\nmodels at {'x'.join(map(str, args.size))}, width {args.width}:")
     print(f"{'model':<8} {'params':>11} {'GFLOPs':>8} {'ms':>9} {'floor ms':>9} {'ratio':>6} {'peak MiB':>9}")
     for r in rows:
         print(

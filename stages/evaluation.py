@@ -13,7 +13,7 @@ from torch import nn
 
 from esnet.data import EvalTransform, write_image
 from esnet.metrics import DisparityMetrics, occlusion_mask_quality
-from esnet.models import StereoNet, fold_batchnorm, predict
+from esnet.models import predict
 from esnet.visualize import colorize_disparity, error_map, gray, panel
 
 
@@ -28,8 +28,6 @@ class PairResult:
 
 def predictions(model: nn.Module, dataset, device: torch.device, max_pairs: int | None = None) -> Iterator[PairResult]:
     """Predict every pair (the first `max_pairs`) at full size, one at a time."""
-    if isinstance(model, StereoNet):
-        model = fold_batchnorm(model)  # eval-only copy: fewer passes per pair, and `model` itself is untouched
     transform = EvalTransform()
     n = len(dataset) if max_pairs is None else min(max_pairs, len(dataset))
     for i in range(n):

@@ -4,7 +4,7 @@ import pytest
 import torch
 from torch import nn
 
-from esnet.models import build_model, fold_batchnorm, predict
+from esnet.models import build_model, predict
 from esnet.models.blocks import IConv
 from esnet.models.matching import FMM, MaskFMM
 
@@ -162,27 +162,3 @@ def test_fmm_gradient_is_finite_where_features_match_exactly():
     FMM(1)(fl, fr, torch.zeros(1, 1, 4, 8)).sum().backward()
     assert torch.isfinite(fl.grad).all() and torch.isfinite(fr.grad).all()
 
-
-@pytest.mark.parametrize("name", ["fadnets", "esnet", "esnet_m"])
-def test_folded_batchnorm_copy_equals_the_model_in_eval_mode(name):
-    torch.manual_seed(0)
-    model = build_model(name, width=0.125)
-    for m in model.modules():  # statistics far from the identity, so a wrong fold cannot pass
-        if isinstance(m, nn.BatchNorm2d):
-            m.running_mean.uniform_(-0.5, 0.5)
-            m.running_var.uniform_(0.5, 2.0)
-            m.weight.data.uniform_(0.5, 1.5)
-            m.bias.data.uniform_(-0.2, 0.2)
-    model.eval()
-    before = {k: v.clone() for k, v in model.state_dict().items()}
-    folded = fold_batchnorm(model)
-    assert not any(isinstance(m, nn.BatchNorm2d) for m in folded.modules())
-    left, right = torch.randn(1, 3, 128, 192), torch.randn(1, 3, 128, 192)
-    with torch.no_grad():
-        a, b = model(left, right), folded(left, right)
-    for x, y in zip(a.disparities, b.disparities, strict=True):
-        torch.testing.assert_close(y, x, rtol=1e-4, atol=1e-3)
-    if a.mask_logits is not None:
-        for x, y in zip(a.mask_logits, b.mask_logits, strict=True):
-            torch.testing.assert_close(y, x, rtol=1e-4, atol=1e-3)
-    assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())  # the original is untouched

@@ -246,7 +246,8 @@ def test_cli_evaluate_scores_a_checkpoint_and_writes_what_was_asked(tmp_path, sf
     ckpt = save_model(build_model("esnet_m", width=0.0625), tmp_path / "m.pt", stage="t", seed=0, steps=0)
     out = tmp_path / "report.json"
     args = ["evaluate", "--checkpoint", str(ckpt), "--data", f"sceneflow={sf_root}:test", "--max-pairs", "2",
-            "--json", str(out), "--save-predictions", str(tmp_path / "pfm"), "--visualize", str(tmp_path / "png")]  # fmt: skip
+            "--json", str(out), "--save-predictions", str(tmp_path / "pfm"),
+            "--visualize", str(tmp_path / "png")]  # fmt: skip
     result = CliRunner().invoke(main, args)
     assert result.exit_code == 0, result.output
     report = json.loads(out.read_text())

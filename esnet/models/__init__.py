@@ -8,7 +8,7 @@ disparity = predict(model, left, right).disparity    # (B, 1, H, W), full-resolu
 from __future__ import annotations
 
 from .checkpoint import CheckpointLoadError, load_model, read_checkpoint, save_model
-from .inference import Prediction, fold_batchnorm, predict
+from .inference import Prediction, predict
 from .network import ARCHITECTURES, StereoNet, StereoOutput, check_inputs
 
 
@@ -25,7 +25,6 @@ __all__ = [
     "StereoOutput",
     "build_model",
     "check_inputs",
-    "fold_batchnorm",
     "load_model",
     "predict",
     "read_checkpoint",

@@ -2,15 +2,11 @@
 
 from __future__ import annotations
 
-import copy
 from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
-from torch import nn
-from torch.nn.utils.fusion import fuse_conv_bn_eval
 
-from .blocks import ResBlock
 from .network import StereoNet, check_inputs
 
 MULTIPLE = 64
@@ -48,18 +44,3 @@ def predict(model: StereoNet, left: torch.Tensor, right: torch.Tensor) -> Predic
     mask = None if out.mask_logits is None else torch.sigmoid(out.mask_logits[0][..., :h, :w])
     return Prediction(disparity=disparity, visibility=mask)
 
-
-def fold_batchnorm(model: StereoNet) -> StereoNet:
-    """An eval-mode copy of `model` with every BatchNorm folded into the convolution before it.
-
-    Equal to `model` in eval mode up to float rounding, with one pass over each ResBlock activation fewer. For
-    inference only: the copy's BatchNorms are gone, so train, save and load the original.
-    """
-    fused = copy.deepcopy(model).eval()
-    for block in fused.modules():
-        if isinstance(block, ResBlock):
-            block.conv1, block.bn1 = fuse_conv_bn_eval(block.conv1, block.bn1), nn.Identity()
-            block.conv2, block.bn2 = fuse_conv_bn_eval(block.conv2, block.bn2), nn.Identity()
-            if block.shortcut is not None:
-                block.shortcut = nn.Sequential(fuse_conv_bn_eval(*block.shortcut), nn.Identity())
-    return fused.to(memory_format=torch.channels_last)
