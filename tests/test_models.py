@@ -161,4 +161,3 @@ def test_fmm_gradient_is_finite_where_features_match_exactly():
     fr = torch.zeros(1, 4, 8, 16, requires_grad=True)
     FMM(1)(fl, fr, torch.zeros(1, 1, 4, 8)).sum().backward()
     assert torch.isfinite(fl.grad).all() and torch.isfinite(fr.grad).all()
-

@@ -43,4 +43,3 @@ def predict(model: StereoNet, left: torch.Tensor, right: torch.Tensor) -> Predic
     disparity = out.disparity[..., :h, :w]
     mask = None if out.mask_logits is None else torch.sigmoid(out.mask_logits[0][..., :h, :w])
     return Prediction(disparity=disparity, visibility=mask)
-
