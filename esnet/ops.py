@@ -375,6 +375,9 @@ def _check_count(value: int, name: str, minimum: int) -> None:
 # ----------------------------------------------------------------------------------------------------------------
 
 
+_LOCAL_BLOCK_ELEMENTS = 1 << 20  # elements of one block's product in the NHWC local correlation (4 MB in fp32)
+
+
 def local_correlation(left: Tensor, right: Tensor, radius: int = 2) -> Tensor:
     """Two-sided 1-D correlation in a small window (ESNet's FMM, after warping the right features).
 
@@ -395,13 +398,19 @@ def local_correlation(left: Tensor, right: Tensor, radius: int = 2) -> Tensor:
         # NHWC (the models run channels_last): channels are innermost, so one pass per displacement (a product and
         # a contiguous channel sum over the overlapping columns) is cheap, while padding or a banded matmul would
         # first copy both maps into NCHW. 2R + 1 passes (5 in ESNet), each vectorised over the whole map.
+        # Rows go in blocks whose products stay in cache: one pass over a whole 64x288x480 map writes and rereads
+        # a 35 MB temporary per displacement, several times slower than the same work in 4 MB pieces.
         lt, rt = left.permute(0, 2, 3, 1), right.permute(0, 2, 3, 1)  # contiguous (B, H, W, C) views
-        out = left.new_zeros(left.shape[0], left.shape[2], W, 2 * radius + 1)
-        for k in range(2 * radius + 1):
-            d = k - radius
-            lo, hi = max(d, 0), min(W, W + d)  # x - d must stay in [0, W)
-            if lo < hi:
-                out[:, :, lo:hi, k] = (lt[:, :, lo:hi] * rt[:, :, lo - d : hi - d]).mean(-1)
+        B, H, C = left.shape[0], left.shape[2], left.shape[1]
+        out = left.new_zeros(B, H, W, 2 * radius + 1)
+        rows = max(1, _LOCAL_BLOCK_ELEMENTS // (B * W * C))
+        for y in range(0, H, rows):
+            lb, rb = lt[:, y : y + rows], rt[:, y : y + rows]
+            for k in range(2 * radius + 1):
+                d = k - radius
+                lo, hi = max(d, 0), min(W, W + d)  # x - d must stay in [0, W)
+                if lo < hi:
+                    out[:, y : y + rows, lo:hi, k] = (lb[:, :, lo:hi] * rb[:, :, lo - d : hi - d]).mean(-1)
         return out.permute(0, 3, 1, 2)  # (B, 2R + 1, H, W), itself channels_last
     if left.shape[1] < _LOCAL_MATMUL_MIN_CHANNELS:
         # Few channels (images): a matmul over C this short is no faster than plain products, so broadcast over the
