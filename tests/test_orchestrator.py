@@ -260,3 +260,16 @@ def test_cli_evaluate_scores_a_checkpoint_and_writes_what_was_asked(tmp_path, sf
     first = read_pfm(pfms[0])
     panel = cv2.imread(str(pngs[0]))
     assert panel.shape[1] == first.shape[1] and panel.shape[0] == 6 * first.shape[0]  # 6 tiles for esnet_m + truth
+
+
+def test_every_shipped_pipeline_plans_and_the_study_shares_its_prefixes(tmp_path):
+    """All of pipelines/ loads; the study's schedules reuse its ablation's stages (docs/results.md counts on it)."""
+    shipped = sorted(p for p in (ROOT / "pipelines").rglob("*.yaml") if "base" not in p.parts and p.name != "base.yaml")
+    result = CliRunner().invoke(main, ["plan", *map(str, shipped), "--workspace", str(tmp_path / "w")])
+    assert result.exit_code == 0, result.output
+    study = sorted((ROOT / "pipelines" / "study").rglob("*/*.yaml"))
+    assert len(study) == 22
+    result = CliRunner().invoke(main, ["plan", *map(str, study), "--seed", "0", "--workspace", str(tmp_path / "w")])
+    assert result.exit_code == 0, result.output
+    assert result.output.strip().splitlines()[-1] == "in all: 12 reuse, 56 run"
+    assert "study_esnet_pre_sf_ds_k" in result.output and not (tmp_path / "w").exists()
