@@ -5,7 +5,7 @@ import torch
 from torch import nn
 
 from esnet.models import build_model, predict
-from esnet.models.blocks import IConv
+from esnet.models.blocks import IConv, upsample_to
 from esnet.models.matching import FMM, MaskFMM
 
 PAPER_PARAMS = {"fadnets": 71_982_720, "esnet": 71_988_768, "esnet_m": 72_268_487}
@@ -96,6 +96,18 @@ def test_mask_fmm_warps_with_full_resolution_disparity():
     expected = (fl * fl).mean(1)
     torch.testing.assert_close(corr[:, 2, :, shift + 2 : -2], expected[..., shift + 2 : -2], atol=1e-4, rtol=1e-4)
     assert mask_up.shape == (1, 1, 8, 24)
+
+
+@pytest.mark.parametrize("scale", [1, 0])
+def test_mask_fmm_projects_before_upsampling_without_changing_the_function(scale):
+    """features() = relu(adapt(upsample(conv2))), the authors' order, computed as relu(upsample(adapt(conv2)))."""
+    torch.manual_seed(0)
+    m = MaskFMM(scale=scale, coarse_channels=8, channels=3, conv2_channels=16, feat=4).double()
+    nn.init.normal_(m.adapt.bias)  # a non-zero bias: it must pass through the resize unchanged
+    conv2 = torch.randn(2, 16, 5, 7, dtype=torch.float64)
+    like = torch.empty(2, 4, 5 * 2 ** (2 - scale), 7 * 2 ** (2 - scale), dtype=torch.float64)
+    reference = torch.relu(m.adapt(upsample_to(conv2, like)))
+    torch.testing.assert_close(m.features(conv2, like), reference)
 
 
 @pytest.mark.parametrize("name", sorted(PAPER_PARAMS))

@@ -59,7 +59,10 @@ class MaskFMM(nn.Module):
         """conv2 features (B, C2, H/4, W/4) brought to scale s (like's size)."""
         if self.adapt is None:
             return conv2
-        return F.relu(self.adapt(upsample_to(conv2, like)), inplace=True)
+        # Project, then upsample: the same function as the other order (a 1x1 conv and a bilinear resize are both
+        # linear, and each resized pixel's weights sum to 1, so the bias passes through), with the resize on the
+        # projected channels: 3 instead of 128 at full resolution for s=0.
+        return F.relu(upsample_to(self.adapt(conv2), like), inplace=True)
 
     def forward(
         self,
