@@ -27,6 +27,7 @@ __all__ = [
     "deform_conv2d",
     "DeformConv2d",
     "disparity_offsets",
+    "disparity_deform_conv2d",
 ]
 
 PADDING_MODES = ("border", "zeros")
@@ -540,6 +541,39 @@ def deform_conv2d(
     out = torch.matmul(weight.reshape(Cout, Cin * KK), cols).view(B, Cout, Ho, Wo)
     if bias is not None:
         out = out + bias.view(1, Cout, 1, 1)
+    return out
+
+
+def disparity_deform_conv2d(x: Tensor, disparity: Tensor, weight: Tensor) -> Tensor:
+    """``deform_conv2d(x, disparity_offsets(disparity, K), weight, padding=K // 2)``, exactly, at a plain conv's cost.
+
+    Every tap moves by ``(0, -d(y, x))``, so the taps of one output pixel share one fractional column weight, and
+    bilinear sampling (linear) commutes with the sum over taps: the result is the ordinary convolution of ``x``,
+    evaluated at the non-integer column ``x - d`` by 1-D linear interpolation. The convolution is taken over
+    ``W + K - 1`` columns (``K // 2`` beyond each edge, where taps still reach into the image), and zeros beyond.
+
+    Args:
+        x: ``(B, Cin, H, W)``.
+        disparity: ``(B, 1, H, W)`` in pixels of ``x``.
+        weight: ``(Cout, Cin, K, K)``, ``K`` odd.
+
+    Returns:
+        ``(B, Cout, H, W)``.
+    """
+    if x.dim() != 4 or disparity.dim() != 4 or weight.dim() != 4:
+        raise ValueError("disparity_deform_conv2d: expected x (B, C, H, W), disparity (B, 1, H, W), weight 4-D")
+    B, _, H, W = x.shape
+    K = weight.shape[-1]
+    if K % 2 == 0 or weight.shape[-2] != K or weight.shape[1] != x.shape[1]:
+        raise ValueError(f"disparity_deform_conv2d: weight must be (Cout, {x.shape[1]}, K, K) with K odd")
+    if tuple(disparity.shape) != (B, 1, H, W):
+        raise ValueError(f"disparity_deform_conv2d: expected disparity {(B, 1, H, W)}, got {tuple(disparity.shape)}")
+    r = K // 2
+    q = F.conv2d(x, weight, padding=(r, 2 * r))  # columns -r .. W - 1 + r of the zero-padded convolution
+    xs, ys = _pixel_grid(B, H, W, disparity)
+    out = _sample(q, xs - disparity[:, 0] + r, ys, "zeros")
+    if x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous():
+        out = out.contiguous(memory_format=torch.channels_last)
     return out
 
 

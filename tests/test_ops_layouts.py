@@ -53,3 +53,20 @@ def test_local_correlation_nhwc_in_row_blocks_equals_one_pass(monkeypatch):
     torch.testing.assert_close(whole, local_correlation(left, right, 2))
     a, b = nhwc(left).requires_grad_(), nhwc(right).requires_grad_()
     assert torch.autograd.gradcheck(lambda x, y: local_correlation(x, y, 2), (a, b))
+
+
+@pytest.mark.parametrize("kernel", [1, 3, 5])
+def test_disparity_deform_conv2d_equals_the_generic_deformable_conv(kernel):
+    """ESNet-M's warp: a plain conv + 1-D interpolation must equal deform_conv2d with offsets (0, -d) for every
+    tap, values and gradients, including disparities that leave the image on either side."""
+    from esnet.ops import disparity_deform_conv2d
+
+    torch.manual_seed(kernel)
+    x = torch.randn(2, 5, 6, 11, dtype=torch.float64)
+    disp = torch.rand(2, 1, 6, 11, dtype=torch.float64) * 16 - 3
+    weight = torch.randn(4, 5, kernel, kernel, dtype=torch.float64)
+    reference = deform_conv2d(x, disparity_offsets(disp, kernel), weight, padding=kernel // 2)
+    torch.testing.assert_close(disparity_deform_conv2d(x, disp, weight), reference)
+    torch.testing.assert_close(disparity_deform_conv2d(nhwc(x), disp, nhwc(weight)), reference)
+    args = (x.requires_grad_(), disp.requires_grad_(), weight.requires_grad_())
+    assert torch.autograd.gradcheck(disparity_deform_conv2d, args)

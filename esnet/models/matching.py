@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from esnet.ops import DeformConv2d, disparity_offsets, local_correlation, warp
+from esnet.ops import DeformConv2d, disparity_deform_conv2d, local_correlation, warp
 
 from .blocks import upsample_to
 
@@ -77,7 +77,8 @@ class MaskFMM(nn.Module):
         fl, fr = self.features(conv2_l, feat), self.features(conv2_r, feat)
         disp = upsample_to(coarse, feat) / 2**self.scale
         mask = upsample_to(mask_coarse, feat)
-        warped = self.deform(fr, disparity_offsets(disp, 3))
+        # = self.deform(fr, disparity_offsets(disp, 3)), exactly, as a plain conv plus a 1-D warp (see the op).
+        warped = disparity_deform_conv2d(fr, disp, self.deform.weight)
         warped = F.leaky_relu(warped * torch.sigmoid(mask) + self.mu(feat), 0.1)
         corr = F.leaky_relu(local_correlation(fl, warped, RADIUS), 0.1)
         return corr, mask
