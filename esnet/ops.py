@@ -453,6 +453,15 @@ def _pixel_grid(B: int, H: int, W: int, like: Tensor) -> tuple[Tensor, Tensor]:
     return xs, ys
 
 
+def _layout_of(x: Tensor, out: Tensor) -> Tensor:
+    """`out` (grid_sample's NCHW answer) in x's layout when x is channels_last: the FMMs multiply it with
+    channels_last features several times, and a mixed-layout product reads one side across strides. One copy
+    back is cheaper than those strided reads."""
+    if x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous():
+        return out.contiguous(memory_format=torch.channels_last)
+    return out
+
+
 def warp(x: Tensor, disparity: Tensor, padding: str = "border") -> Tensor:
     """Backward-warp ``x`` by a disparity: ``out[:, :, y, x] = x[:, :, y, x - d(y, x)]``, bilinearly.
 
@@ -474,12 +483,7 @@ def warp(x: Tensor, disparity: Tensor, padding: str = "border") -> Tensor:
             f"warp: expected disparity of shape {(B, 1, H, W)} for x {tuple(x.shape)}, got {tuple(disparity.shape)}"
         )
     xs, ys = _pixel_grid(B, H, W, disparity)
-    out = _sample(x, xs - disparity[:, 0], ys, padding)
-    if x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous():
-        # grid_sample answers in NCHW; the FMM then multiplies it with channels_last features 6 times, and a
-        # mixed-layout product reads one side across strides. One copy back is cheaper than those strided reads.
-        out = out.contiguous(memory_format=torch.channels_last)
-    return out
+    return _layout_of(x, _sample(x, xs - disparity[:, 0], ys, padding))
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -571,10 +575,7 @@ def disparity_deform_conv2d(x: Tensor, disparity: Tensor, weight: Tensor) -> Ten
     r = K // 2
     q = F.conv2d(x, weight, padding=(r, 2 * r))  # columns -r .. W - 1 + r of the zero-padded convolution
     xs, ys = _pixel_grid(B, H, W, disparity)
-    out = _sample(q, xs - disparity[:, 0] + r, ys, "zeros")
-    if x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous():
-        out = out.contiguous(memory_format=torch.channels_last)
-    return out
+    return _layout_of(x, _sample(q, xs - disparity[:, 0] + r, ys, "zeros"))
 
 
 class DeformConv2d(nn.Module):

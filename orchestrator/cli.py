@@ -158,7 +158,7 @@ def _ws_flag(workspace) -> str:
 def plan_cmd(pipelines, workspace, overrides, seeds):
     """Show what `run` would do (run, resume, reuse, skip) without running anything or needing the data."""
     from .data import Datasets
-    from .runner import plan
+    from .runner import RESUME, REUSE, RUN, UNKNOWN, plan
     from .store import Workspace, workspace_path
 
     ws = Workspace(workspace_path(workspace))
@@ -169,14 +169,14 @@ def plan_cmd(pipelines, workspace, overrides, seeds):
         click.echo(f"{spec.name}  seed {spec.seed}  schedule {spec.schedule}  model {model}")
         rows = [["stage", "kind", "from", "data", "key", "action"]]
         for p in plan(spec, ws if ws.exists else None, Datasets(None), strict_data=False):
-            action = _ACTIONS[p.state]
-            if p.state in ("run", "resume") and p.key in earlier:
-                action, p.note = "reuse", f"from {earlier[p.key]}, computed earlier in this run"
-            elif p.state in ("run", "resume", "unknown") and p.key:
+            action, note = _ACTIONS[p.state], p.note
+            if p.state in (RUN, RESUME) and p.key in earlier:
+                action, note = _ACTIONS[REUSE], f"from {earlier[p.key]}, computed earlier in this run"
+            elif p.state in (RUN, RESUME, UNKNOWN) and p.key:
                 earlier[p.key] = f"{spec.name}:{p.name}"
             counts[action] = counts.get(action, 0) + 1
             rows.append(
-                [p.name, p.kind, p.upstream or "-", p.data, p.key or "?", action + (f"  {p.note}" if p.note else "")]
+                [p.name, p.kind, p.upstream or "-", p.data, p.key or "?", action + (f"  {note}" if note else "")]
             )
         click.echo(_table(rows, indent="  "))
     click.echo("in all: " + ", ".join(f"{n} {a}" for a, n in sorted(counts.items())))

@@ -26,12 +26,11 @@ def rows_for(pipelines, workspace) -> tuple[list[dict], list[str]]:
     for path in pipelines:
         spec = load_pipeline(path)
         records = [r for r in ws.pipeline_records(spec.name) if r.get("status") == "FINISHED"] if ws.exists else []
-        values: dict[str, list[float]] = {}
         by_seed: dict[str, dict[int, float]] = {}
         for r in records:
             for k, v in r.get("metrics", {}).items():
-                values.setdefault(k, []).append(float(v))
                 by_seed.setdefault(k, {})[r["seed"]] = float(v)
+        values = {k: list(v.values()) for k, v in by_seed.items()}
         for k in values:
             if k not in metric_names and k.rpartition("/")[2] in HEADLINE:
                 metric_names.append(k)
