@@ -23,6 +23,7 @@ from torch.utils.flop_counter import FlopCounterMode
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import dense_conv_gflops, machine, median_ms, peak_memory_mib  # noqa: E402
 
+from esnet.allocator import retain_freed_memory  # noqa: E402
 from esnet.models import build_model  # noqa: E402
 from esnet.ops import correlation, correlation_loop  # noqa: E402
 
@@ -51,9 +52,15 @@ def _model_case(name, args, device):
     return model, forward
 
 
-def _footprint(name, args) -> dict:
+def _set_up(args) -> None:
+    if not args.system_malloc:
+        retain_freed_memory()  # as the product's stages do
     if args.threads:
         torch.set_num_threads(args.threads)
+
+
+def _footprint(name, args) -> dict:
+    _set_up(args)
     device = torch.device(args.device)
     model, forward = _model_case(name, args, device)
     return {
@@ -137,11 +144,13 @@ def main(argv=None) -> dict:
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--threads", type=int, default=0, help="torch threads (0 = default)")
     p.add_argument("--skip-correlation", action="store_true")
+    p.add_argument(
+        "--system-malloc", action="store_true", help="leave glibc's malloc as it is (see esnet.allocator)"
+    )
     p.add_argument("--json", type=Path, help="also write the results here")
     args = p.parse_args(argv)
     device = torch.device(args.device)
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    _set_up(args)
     torch.manual_seed(0)
 
     dtype = DTYPES[args.dtype] or torch.float32
@@ -149,7 +158,8 @@ def main(argv=None) -> dict:
     rows = bench_models(args, device)
     after = dense_conv_gflops(device, dtype)
     floor = max(before, after)  # the ceiling this machine showed at its best during the run
-    print(f"machine: {machine()}; device {device}, {args.dtype} (the models run channels_last internally)")
+    print(f"machine: {machine()}; device {device}, {args.dtype} (the models run channels_last internally); "
+          f"malloc: {'system' if args.system_malloc else 'retain freed memory'}")  # fmt: skip
     print(f"dense 3x3 conv throughput: {floor:.0f} GFLOP/s (the FLOP floor below; {before:.0f} before the models, "
           f"{after:.0f} after)")  # fmt: skip
     results = {"machine": machine(), "args": vars(args) | {"json": str(args.json)}, "dense_gflops": floor,

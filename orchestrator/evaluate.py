@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from esnet.allocator import retain_freed_memory
 from esnet.data import DataError, build_dataset, normalize, read_image, write_disparity_png, write_pfm
 from esnet.metrics import DisparityMetrics
 from esnet.models import load_model, predict
@@ -32,6 +33,7 @@ def evaluate_checkpoint(
 ) -> dict:
     kind, root, split = parse_data(data)
     dataset = build_dataset(kind, root, split)
+    retain_freed_memory()
     model = load_model(checkpoint)
     device = torch.device("cpu")
     pairs, results = [], []
@@ -52,6 +54,7 @@ def evaluate_checkpoint(
 
 
 def predict_pair(checkpoint: Path, left: Path, right: Path, out: Path) -> np.ndarray:
+    retain_freed_memory()
     model = load_model(checkpoint)
     lt, rt = (torch.from_numpy(normalize(read_image(p))).permute(2, 0, 1)[None] for p in (left, right))
     if lt.shape != rt.shape:

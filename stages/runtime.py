@@ -8,6 +8,8 @@ import random
 import numpy as np
 import torch
 
+from esnet.allocator import retain_freed_memory
+
 from .config import Runtime
 
 
@@ -29,6 +31,7 @@ def set_up(runtime: Runtime, seed: int) -> torch.device:
     torch.manual_seed(seed)
     if device.type == "cpu":
         torch.use_deterministic_algorithms(True, warn_only=True)
+        retain_freed_memory()
     return device
 
 
