@@ -144,9 +144,7 @@ def main(argv=None) -> dict:
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--threads", type=int, default=0, help="torch threads (0 = default)")
     p.add_argument("--skip-correlation", action="store_true")
-    p.add_argument(
-        "--system-malloc", action="store_true", help="leave glibc's malloc as it is (see esnet.allocator)"
-    )
+    p.add_argument("--system-malloc", action="store_true", help="leave glibc's malloc as it is (see esnet.allocator)")
     p.add_argument("--json", type=Path, help="also write the results here")
     args = p.parse_args(argv)
     device = torch.device(args.device)
