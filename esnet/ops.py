@@ -95,23 +95,22 @@ def correlation(left: Tensor, right: Tensor, max_disp: int = 40) -> Tensor:
     W = left.shape[-1]
     # Displacements of W or more never reach inside the image: their channels are all zero.
     d_eff = min(max_disp, W)
-    out = _band_correlation(left, right, d_eff, _block_width(W, d_eff))
+    out = _band_correlation(left, right, d_eff)
     if d_eff < max_disp:
         out = F.pad(out, (0, 0, 0, 0, 0, max_disp - d_eff))
     return out
 
 
-def _band_correlation(left: Tensor, right: Tensor, D: int, Wb: int) -> Tensor:
+def _band_correlation(left: Tensor, right: Tensor, D: int, Wb: int | None = None) -> Tensor:
     """Dispatch on memory layout: channels_last maps (the models' layout) stay NHWC, anything else goes NCHW.
 
     Converting between the two is a full transpose of both maps, which costs more than the correlation itself.
+    ``Wb`` (row block width) defaults to the layout's best.
     """
+    W = left.shape[-1]
     if _is_nhwc(left) or _is_nhwc(right):
-        nhwc = torch.channels_last
-        return _BandCorrelationNHWC.apply(
-            left.contiguous(memory_format=nhwc), right.contiguous(memory_format=nhwc), D, Wb
-        )
-    return _BandCorrelation.apply(left.contiguous(), right.contiguous(), D, Wb)
+        return _flat_correlation(left, right, 0, D - 1, Wb or _flat_block_width(W))
+    return _BandCorrelation.apply(left.contiguous(), right.contiguous(), D, Wb or _block_width(W, D))
 
 
 def _is_nhwc(x: Tensor) -> bool:
@@ -128,6 +127,18 @@ def _block_width(W: int, D: int) -> int:
     if W <= 32:
         return W
     return min(range(16, 49), key=lambda wb: (-(-W // wb) * wb, abs(wb - 24), wb))
+
+
+def _flat_block_width(W: int) -> int:
+    """Row block width for ``_FlatBandCorrelation``: the least row padding (a copy), then nearest 8 pixels.
+
+    Measured on this machine's CPU (2 threads): 8-pixel blocks ran the (4, 256, 48, 96) 40-displacement volume in
+    3.1-3.8 ms against 4.6-7.7 ms with 24 (the ``(8, C) @ (C, 47)`` products waste less on the halo and still run
+    near matmul speed), and the 5-displacement local volume of (1, 64, 288, 480) in 5.8 ms against 6.2 ms.
+    """
+    if W <= 8:
+        return W
+    return min(range(4, 17), key=lambda wb: (-(-W // wb) * wb, abs(wb - 8), wb))
 
 
 class _Geometry:
@@ -234,80 +245,134 @@ class _BandCorrelation(torch.autograd.Function):
         return grad_left, grad_right, None, None
 
 
-class _BandCorrelationNHWC(torch.autograd.Function):
-    """``correlation`` on channels_last maps: the same banded matmuls, laid out for NHWC.
+class _FlatGeometry:
+    """NHWC maps read as one flat sequence of ``N = B * H * Wp`` pixels of ``C`` channels (rows zero-padded to
+    ``Wp``, a multiple of ``Wb``), cut into ``nblk = N / Wb`` blocks. Displacements ``d = lo .. hi`` (``D``);
+    block ``k`` of left pixels meets the ``K = Wb + D - 1`` right pixels from ``k * Wb - hi``."""
 
-    With channels innermost the whole batch is one flat sequence of pixels, ``(B * H * Wp, C)``: left blocks
-    ``(Wb, C)`` and right windows ``(K, C)`` start ``Wb`` pixels apart everywhere, so one ``bmm`` covers all
-    ``N = B * n`` blocks, and both gradients come out of their ``bmm`` already in NHWC order. Only the first ``q``
-    windows (before the first pixel) and, in backward, the last ``q`` forward-looking left windows (past the last
-    pixel) use small zero-padded copies; rows that need padding to whole blocks use a padded copy of the maps.
+    def __init__(self, B: int, C: int, H: int, W: int, lo: int, hi: int, Wb: int) -> None:
+        self.B, self.C, self.H, self.W, self.lo, self.hi, self.Wb = B, C, H, W, lo, hi, Wb
+        self.Wp = -(-W // Wb) * Wb
+        self.N = B * H * self.Wp
+        self.nblk = self.N // Wb
+        self.D = hi - lo + 1
+        self.K = Wb + self.D - 1
+
+    def rows(self, x: Tensor) -> Tensor:
+        """``(N, C)`` contiguous pixels of a channels_last ``(B, C, H, W)`` map (a view unless rows need padding)."""
+        rows = x.permute(0, 2, 3, 1)
+        if self.Wp != self.W:
+            rows = F.pad(rows, (0, 0, 0, self.Wp - self.W))
+        return rows.reshape(self.N, self.C)
+
+    def windows(self, src: Tensor, start: int) -> list[tuple[int, int, Tensor]]:
+        """``(first block, end block, (n, K, C) windows)`` covering every block: window ``k`` is the ``K`` pixels of
+        ``src`` ``(N, C)`` from ``k * Wb + start``, zeros outside ``[0, N)``.
+
+        Windows lie ``Wb`` pixels apart in the flat sequence, so inside the map they are strided views, one ``bmm``
+        for all of them; only the few that reach past either end come from small zero-padded copies.
+        """
+        N, C, K, Wb, nblk = self.N, self.C, self.K, self.Wb, self.nblk
+        head = min(nblk, max(0, -(start // Wb)))  # windows starting before pixel 0: ceil(-start / Wb)
+        tail = max(head, min(nblk, (N - K - start) // Wb + 1))  # first window ending past pixel N - 1
+        parts = []
+        for a, b in ((0, head), (tail, nblk)):
+            if a < b:  # pixels [a * Wb + start, (b - 1) * Wb + start + K) through a zero-padded copy
+                first, end = a * Wb + start, (b - 1) * Wb + start + K
+                buf = src.new_zeros(end - first, C)
+                lo, hi = max(first, 0), min(end, N)
+                buf[lo - first : hi - first] = src[lo:hi]
+                parts.append((a, b, buf.as_strided((b - a, K, C), (Wb * C, C, 1))))
+        if head < tail:
+            offset = src.storage_offset() + (head * Wb + start) * C
+            parts.append((head, tail, src.as_strided((tail - head, K, C), (Wb * C, C, 1), offset)))
+        return parts
+
+    def band(self, prod: Tensor) -> Tensor:
+        """``(B * H, Wp / Wb, Wb, D)`` view of products ``(nblk, Wb, K)`` at ``j = i + e``, diagonal ``e``."""
+        nb, Wb, K = self.Wp // self.Wb, self.Wb, self.K
+        return prod.as_strided((self.B * self.H, nb, Wb, self.D), (nb * Wb * K, Wb * K, K + 1, 1))
+
+    def scale(self, device: torch.device, dtype: torch.dtype) -> Tensor:
+        """``(Wp / Wb, Wb, D)``: ``1 / C`` where pixel ``x`` of a row has its partner ``x - d`` inside the row, else
+        0; index ``e = hi - d``."""
+        x = torch.arange(self.Wp, device=device).view(-1, self.Wb, 1)
+        src = x - (self.hi - torch.arange(self.D, device=device))
+        inside = (src >= 0) & (src < self.W)
+        return inside.to(dtype) * (1.0 / self.C)
+
+
+def _flat_correlation(left: Tensor, right: Tensor, lo: int, hi: int, Wb: int) -> Tensor:
+    """``(B, D, H, W)`` channels_last: ``mean_c left(x) * right(x - d)`` for ``d = lo .. hi`` (channel ``d - lo``),
+    0 where ``x - d`` leaves the row; ``left``, ``right`` channels_last ``(B, C, H, W)``."""
+    nhwc = torch.channels_last
+    return _FlatBandCorrelation.apply(
+        left.contiguous(memory_format=nhwc), right.contiguous(memory_format=nhwc), lo, hi, Wb
+    )
+
+
+class _FlatBandCorrelation(torch.autograd.Function):
+    """Banded correlation of channels_last maps (see ``_FlatGeometry``).
+
+    With channels innermost the whole batch is one flat sequence of pixels: left blocks ``(Wb, C)`` and right windows
+    ``(K, C)`` start ``Wb`` pixels apart everywhere, so one ``bmm`` covers all blocks; windows crossing a row's end
+    read the neighbouring row, and exactly those products are masked. Both gradients come out of their ``bmm``
+    already in NHWC order.
     """
 
     @staticmethod
-    def forward(ctx, left: Tensor, right: Tensor, D: int, Wb: int) -> Tensor:  # type: ignore[override]
-        g = _Geometry(*left.shape, D, Wb)
-        lp, rp = (_nhwc_rows(t, g) for t in (left, right))  # (B, H, Wp, C) contiguous
-        N, C, K, P, q = g.B * g.n, g.C, g.K, g.P, g.q
-        blocks = lp.as_strided((N, g.Wb, C), (g.Wb * C, C, 1))
-        head = rp.new_zeros(P + q * g.Wb, C)
-        head[P:] = rp.view(-1, C)[: q * g.Wb]
-        prod = left.new_empty(N, g.Wb, K)
-        torch.bmm(blocks[:q], head.as_strided((q, C, K), (g.Wb * C, 1, C)), out=prod[:q])
-        main = rp.as_strided((N - q, C, K), (g.Wb * C, 1, C), rp.storage_offset() + (q * g.Wb - P) * C)
-        torch.bmm(blocks[q:], main, out=prod[q:])
-        band = _band_view(prod.view(g.B, g.n, g.Wb, K), g)  # (B, H, nb, Wb, D), e = D-1-d
-        out_rev = torch.where(_band_valid(g, left.device), band, prod.new_zeros(()))
-        out = out_rev.view(g.B, g.H, g.Wp, D)[:, :, : g.W].flip(-1)
-        out.mul_(1.0 / C)
-        ctx.save_for_backward(lp, rp)
+    def forward(ctx, left: Tensor, right: Tensor, lo: int, hi: int, Wb: int) -> Tensor:  # type: ignore[override]
+        B, C, H, W = left.shape
+        g = _FlatGeometry(B, C, H, W, lo, hi, Wb)
+        lp, rp = g.rows(left), g.rows(right)
+        blocks = lp.view(g.nblk, Wb, C)
+        prod = left.new_empty(g.nblk, Wb, g.K)
+        for a, b, win in g.windows(rp, -hi):
+            torch.bmm(blocks[a:b], win.transpose(1, 2), out=prod[a:b])
+        scale = g.scale(left.device, left.dtype)
+        out = torch.mul(g.band(prod), scale).reshape(B, H, g.Wp, g.D)[:, :, :W].flip(-1)  # e = hi - d -> d - lo
+        ctx.save_for_backward(lp, rp, scale)
         ctx.geometry = g
-        return out.permute(0, 3, 1, 2)  # (B, D, H, W), channels_last
+        return out.permute(0, 3, 1, 2)
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad: Tensor):  # type: ignore[override]
-        lp, rp = ctx.saved_tensors
+        lp, rp, scale = ctx.saved_tensors
         g = ctx.geometry
-        N, C, K, P, q, Wb = g.B * g.n, g.C, g.K, g.P, g.q, g.Wb
+        C, Wb, K, D = g.C, g.Wb, g.K, g.D
+        ge = grad.permute(0, 2, 3, 1).flip(-1)  # (B, H, W, D), index e
+        if g.Wp != g.W:
+            ge = F.pad(ge, (0, 0, 0, g.Wp - g.W))
+        ge = ge.reshape(g.B * g.H, -1, Wb, D).mul_(scale)  # masked and scaled like the forward
         grad_left = grad_right = None
         if ctx.needs_input_grad[0]:
-            gd = grad.permute(0, 2, 3, 1).flip(-1).mul_(1.0 / C)  # (B, H, W, D), e = D-1-d
-            if g.Wp != g.W:
-                gd = F.pad(gd, (0, 0, 0, g.Wp - g.W))
-            gprod = grad.new_zeros(g.B, g.n, Wb, K)
-            valid = _band_valid(g, grad.device)
-            _band_view(gprod, g).copy_(torch.where(valid, gd.view(g.B, g.H, g.nb, Wb, g.D), gd.new_zeros(())))
-            gprod = gprod.view(N, Wb, K)
-            # (Wb, C) = gprod (Wb, K) @ right window (K, C): the result rows are NHWC pixels.
-            glp = grad.new_empty(g.B, g.H, g.Wp, C)
-            gl_blocks = glp.view(N, Wb, C)
-            head = rp.new_zeros(P + q * Wb, C)
-            head[P:] = rp.view(-1, C)[: q * Wb]
-            torch.bmm(gprod[:q], head.as_strided((q, K, C), (Wb * C, C, 1)), out=gl_blocks[:q])
-            main = rp.as_strided((N - q, K, C), (Wb * C, C, 1), rp.storage_offset() + (q * Wb - P) * C)
-            torch.bmm(gprod[q:], main, out=gl_blocks[q:])
-            grad_left = glp[:, :, : g.W].permute(0, 3, 1, 2)
+            # d left block (Wb, C) = band (Wb, K) @ its right window (K, C).
+            gprod = grad.new_zeros(g.nblk, Wb, K)
+            g.band(gprod).copy_(ge)
+            glp = grad.new_empty(g.nblk, Wb, C)
+            for a, b, win in g.windows(rp, -g.hi):
+                torch.bmm(gprod[a:b], win, out=glp[a:b])
+            grad_left = _unflatten_rows(glp, g)
         if ctx.needs_input_grad[1]:
-            band = _right_band(grad, g).view(N, Wb, K)
-            grp = grad.new_empty(g.B, g.H, g.Wp, C)
-            gr_blocks = grp.view(N, Wb, C)
-            # Forward-looking left windows (K, C) start at each block; the last q run past the last pixel.
-            main = lp.as_strided((N - q, K, C), (Wb * C, C, 1))
-            torch.bmm(band[: N - q], main, out=gr_blocks[: N - q])
-            tail = lp.new_zeros(q * Wb + P, C)
-            tail[: q * Wb] = lp.view(-1, C)[lp.numel() // C - q * Wb :]
-            torch.bmm(band[N - q :], tail.as_strided((q, K, C), (Wb * C, C, 1)), out=gr_blocks[N - q :])
-            grad_right = grp[:, :, : g.W].permute(0, 3, 1, 2)
-        return grad_left, grad_right, None, None
+            # Right pixel p meets left pixels p + d: a forward-looking left window from k * Wb + lo per block, and a
+            # band holding grad(p + d, d) at (jj, jj + d - lo), read through a skewed view of the flat gradient.
+            pre, post = max(-g.lo, 0), max(g.hi, 0)
+            gx = grad.new_zeros(pre + g.N + post, D)
+            gx[pre : pre + g.N] = ge.reshape(g.N, D).flip(-1)  # index d - lo
+            skew = gx.as_strided((g.nblk, Wb, D), (Wb * D, D, D + 1), (pre + g.lo) * D)
+            band = grad.new_zeros(g.nblk, Wb, K)
+            band.as_strided((g.nblk, Wb, D), (Wb * K, K + 1, 1)).copy_(skew)
+            grp = grad.new_empty(g.nblk, Wb, C)
+            for a, b, win in g.windows(lp, g.lo):
+                torch.bmm(band[a:b], win, out=grp[a:b])
+            grad_right = _unflatten_rows(grp, g)
+        return grad_left, grad_right, None, None, None
 
 
-def _nhwc_rows(x: Tensor, g: _Geometry) -> Tensor:
-    """``(B, H, Wp, C)`` contiguous view of a channels_last map, zero-padding rows to whole blocks if needed."""
-    rows = x.permute(0, 2, 3, 1)
-    if g.Wp == g.W:
-        return rows
-    return F.pad(rows, (0, 0, 0, g.Wp - g.W))
+def _unflatten_rows(blocks: Tensor, g: _FlatGeometry) -> Tensor:
+    """``(B, C, H, W)`` channels_last view of per-pixel rows ``(nblk, Wb, C)``, row padding dropped."""
+    return blocks.view(g.B, g.H, g.Wp, g.C)[:, :, : g.W].permute(0, 3, 1, 2)
 
 
 def _right_band(grad: Tensor, g: _Geometry) -> Tensor:
@@ -394,26 +459,15 @@ def local_correlation(left: Tensor, right: Tensor, radius: int = 2) -> Tensor:
     _check_count(radius, "radius", minimum=0)
     if radius == 0:
         return (left * right).mean(1, keepdim=True)
-    W = left.shape[-1]
-    if left.is_contiguous(memory_format=torch.channels_last) and left.shape[1] > 1:
-        # NHWC (the models run channels_last): channels are innermost, so one pass per displacement (a product and
-        # a contiguous channel sum over the overlapping columns) is cheap, while padding or a banded matmul would
-        # first copy both maps into NCHW. 2R + 1 passes (5 in ESNet), each vectorised over the whole map.
-        # Rows go in blocks whose products stay in cache: one pass over a whole 64x288x480 map writes and rereads
-        # a 35 MB temporary per displacement, several times slower than the same work in 4 MB pieces.
-        lt, rt = left.permute(0, 2, 3, 1), right.permute(0, 2, 3, 1)  # contiguous (B, H, W, C) views
-        B, H, C = left.shape[0], left.shape[2], left.shape[1]
-        out = left.new_zeros(B, H, W, 2 * radius + 1)
-        rows = max(1, _LOCAL_BLOCK_ELEMENTS // (B * W * C))
-        for y in range(0, H, rows):
-            lb, rb = lt[:, y : y + rows], rt[:, y : y + rows]
-            for k in range(2 * radius + 1):
-                d = k - radius
-                lo, hi = max(d, 0), min(W, W + d)  # x - d must stay in [0, W)
-                if lo < hi:
-                    out[:, y : y + rows, lo:hi, k] = (lb[:, :, lo:hi] * rb[:, :, lo - d : hi - d]).mean(-1)
-        return out.permute(0, 3, 1, 2)  # (B, 2R + 1, H, W), itself channels_last
-    if left.shape[1] < _LOCAL_MATMUL_MIN_CHANNELS:
+    C, W = left.shape[1], left.shape[-1]
+    if _is_nhwc(left) or _is_nhwc(right):
+        if C >= _LOCAL_MATMUL_MIN_CHANNELS:
+            # The banded matmul in the flat NHWC layout: 3-4x faster than 2R + 1 product-and-sum passes forward,
+            # about 8x forward + backward, at ESNet's 64x288x480 and 128x144x240.
+            return _flat_correlation(left, right, -radius, radius, _flat_block_width(W))
+        nhwc = torch.channels_last
+        return _local_passes_nhwc(left.contiguous(memory_format=nhwc), right.contiguous(memory_format=nhwc), radius)
+    if C < _LOCAL_MATMUL_MIN_CHANNELS:
         # Few channels (images): a matmul over C this short is no faster than plain products, so broadcast over the
         # 2R + 1 shifted views at once; the (B, 2R + 1, C, H, W) product is small for small C.
         shifted = F.pad(right, (radius, radius)).unfold(3, W, 1).permute(0, 3, 1, 2, 4)  # view m: r(x + m - R)
@@ -422,6 +476,27 @@ def local_correlation(left: Tensor, right: Tensor, radius: int = 2) -> Tensor:
     # l'(x + R) . r'(x + R - k) = l(x) . r(x - (k - R)), and one-sided masking is exactly "x - d < 0".
     vol = correlation(F.pad(left, (radius, 0)), F.pad(right, (0, radius)), 2 * radius + 1)
     return vol[..., radius : radius + W]
+
+
+def _local_passes_nhwc(left: Tensor, right: Tensor, radius: int) -> Tensor:
+    """``local_correlation`` of channels_last maps with few channels (images): one product-and-channel-sum pass per
+    displacement over the overlapping columns, no copy of either map.
+
+    Rows go in blocks whose products stay in cache: one pass over a whole map writes and rereads a temporary as big
+    as the map per displacement, several times slower than the same work in 4 MB pieces.
+    """
+    B, C, H, W = left.shape
+    lt, rt = left.permute(0, 2, 3, 1), right.permute(0, 2, 3, 1)  # contiguous (B, H, W, C) views
+    out = left.new_zeros(B, H, W, 2 * radius + 1)
+    rows = max(1, _LOCAL_BLOCK_ELEMENTS // (B * W * C))
+    for y in range(0, H, rows):
+        lb, rb = lt[:, y : y + rows], rt[:, y : y + rows]
+        for k in range(2 * radius + 1):
+            d = k - radius
+            lo, hi = max(d, 0), min(W, W + d)  # x - d must stay in [0, W)
+            if lo < hi:
+                out[:, y : y + rows, lo:hi, k] = (lb[:, :, lo:hi] * rb[:, :, lo - d : hi - d]).mean(-1)
+    return out.permute(0, 3, 1, 2)  # (B, 2R + 1, H, W), itself channels_last
 
 
 # ----------------------------------------------------------------------------------------------------------------

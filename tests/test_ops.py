@@ -181,6 +181,23 @@ def test_correlation_row_blocking_values_and_gradcheck(layout, W, D, block):
     assert torch.autograd.gradcheck(lambda a, b: _band_correlation(a, b, D, block), (left, right))
 
 
+@pytest.mark.parametrize("lo,hi", [(-2, 2), (0, 3), (-3, 0), (-1, 4)])
+@pytest.mark.parametrize("W,block", [(10, 3), (9, 4), (2, 2), (5, 8)])
+def test_flat_band_correlation_values_and_gradcheck(lo, hi, W, block):
+    # The NHWC path of correlation (d = 0 .. D-1) and of local_correlation (d = -R .. R) reads both maps as one
+    # flat pixel sequence: windows cross rows (masked), the first and last reach past the maps (padded copies),
+    # rows may need padding to whole blocks, and on the tiniest maps one window spans several rows.
+    from esnet.ops import _flat_correlation
+
+    nhwc = torch.channels_last
+    left = rand(2, 3, 2, W, seed=37).contiguous(memory_format=nhwc).requires_grad_()
+    right = rand(2, 3, 2, W, seed=38).contiguous(memory_format=nhwc).requires_grad_()
+    out = _flat_correlation(left, right, lo, hi, block)
+    assert out.is_contiguous(memory_format=nhwc)
+    torch.testing.assert_close(out, ref_correlation(left, right, range(lo, hi + 1)))
+    assert torch.autograd.gradcheck(lambda a, b: _flat_correlation(a, b, lo, hi, block), (left, right))
+
+
 @pytest.mark.parametrize("left_nhwc,right_nhwc", [(True, True), (True, False), (False, True)])
 def test_correlation_channels_last_inputs(left_nhwc, right_nhwc):
     # The models run channels_last: such maps are correlated in place and give a channels_last volume.
