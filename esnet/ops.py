@@ -522,6 +522,47 @@ def _sample(x: Tensor, px: Tensor, py: Tensor, padding: str) -> Tensor:
     return F.grid_sample(x, grid.to(x.dtype), mode="bilinear", padding_mode=padding, align_corners=True)
 
 
+# From this many channels on, channels_last maps are sampled by whole-pixel gathers (``_sample_rows``) on the CPU:
+# 2.5x faster than grid_sample plus the copy back to NHWC at 64 and 128 channels; 1.7x slower at 3 (images).
+_ROW_GATHER_MIN_CHANNELS = 16
+
+
+def _rows_path(x: Tensor) -> bool:
+    return x.device.type == "cpu" and x.shape[1] >= _ROW_GATHER_MIN_CHANNELS and _is_nhwc(x)
+
+
+def _columns(W: int, like: Tensor) -> Tensor:
+    return torch.arange(W, device=like.device, dtype=like.dtype)
+
+
+def _sample_rows(x: Tensor, px: Tensor, padding: str) -> Tensor:
+    """Linearly sample channels_last ``x`` ``(B, C, H, Wx)`` at columns ``px`` ``(B, H, Wo)`` of the same rows.
+
+    What ``_sample`` computes when every sample sits on its own row (``py = y``, integer), for channels_last maps:
+    two whole-pixel gathers of ``C`` contiguous values and one lerp, where ``grid_sample`` answers in NCHW (a copy
+    back to NHWC) and interpolates in both axes. Returns ``(B, C, H, Wo)`` channels_last.
+    """
+    B, C, H, Wx = x.shape
+    Wo = px.shape[-1]
+    if padding == "border":
+        px = px.clamp(0, Wx - 1)
+    x0 = px.floor()
+    a = (px - x0).reshape(-1, 1)
+    i0 = x0.long()
+    base = (torch.arange(B * H, device=x.device) * Wx).view(B, H, 1)
+    flat = x.permute(0, 2, 3, 1).reshape(B * H * Wx, C)
+    i1 = i0 + 1
+    v0 = flat.index_select(0, (base + i0.clamp(0, Wx - 1)).view(-1))
+    v1 = flat.index_select(0, (base + i1.clamp(0, Wx - 1)).view(-1))
+    if padding == "zeros":  # taps outside the row read zeros: blank the few gathered rows that are off it
+        for v, i in ((v0, i0), (v1, i1)):
+            off = ((i < 0) | (i >= Wx)).view(-1).nonzero().view(-1)
+            if off.numel():
+                v.index_fill_(0, off, 0.0)
+    out = torch.lerp(v0, v1, a)
+    return out.view(B, H, Wo, C).permute(0, 3, 1, 2)
+
+
 def _pixel_grid(B: int, H: int, W: int, like: Tensor) -> tuple[Tensor, Tensor]:
     ys = torch.arange(H, device=like.device, dtype=like.dtype).view(1, H, 1).expand(B, H, W)
     xs = torch.arange(W, device=like.device, dtype=like.dtype).view(1, 1, W).expand(B, H, W)
@@ -557,6 +598,8 @@ def warp(x: Tensor, disparity: Tensor, padding: str = "border") -> Tensor:
         raise ValueError(
             f"warp: expected disparity of shape {(B, 1, H, W)} for x {tuple(x.shape)}, got {tuple(disparity.shape)}"
         )
+    if _rows_path(x):
+        return _sample_rows(x, _columns(W, disparity) - disparity[:, 0], padding)
     xs, ys = _pixel_grid(B, H, W, disparity)
     return _layout_of(x, _sample(x, xs - disparity[:, 0], ys, padding))
 
@@ -649,6 +692,8 @@ def disparity_deform_conv2d(x: Tensor, disparity: Tensor, weight: Tensor) -> Ten
         raise ValueError(f"disparity_deform_conv2d: expected disparity {(B, 1, H, W)}, got {tuple(disparity.shape)}")
     r = K // 2
     q = F.conv2d(x, weight, padding=(r, 2 * r))  # columns -r .. W - 1 + r of the zero-padded convolution
+    if _rows_path(q):
+        return _sample_rows(q, _columns(W, disparity) - disparity[:, 0] + r, "zeros")
     xs, ys = _pixel_grid(B, H, W, disparity)
     return _layout_of(x, _sample(q, xs - disparity[:, 0] + r, ys, "zeros"))
 

@@ -70,3 +70,34 @@ def test_disparity_deform_conv2d_equals_the_generic_deformable_conv(kernel):
     torch.testing.assert_close(disparity_deform_conv2d(nhwc(x), disp, nhwc(weight)), reference)
     args = (x.requires_grad_(), disp.requires_grad_(), weight.requires_grad_())
     assert torch.autograd.gradcheck(disparity_deform_conv2d, args)
+
+
+@pytest.mark.parametrize("padding", ["border", "zeros"])
+def test_warp_of_wide_nhwc_maps_by_row_gathers_equals_grid_sampling(padding):
+    """From 16 channels on, channels_last maps are warped by whole-pixel gathers instead of grid_sample: the same
+    values (whole-pixel disparities too) and gradients, for disparities that leave the image on either side."""
+    torch.manual_seed(1)
+    x = torch.randn(2, 16, 4, 9, dtype=torch.float64)
+    disp = torch.rand(2, 1, 4, 9, dtype=torch.float64) * 14 - 3
+    whole = disp.round()
+    for d in (disp, whole):
+        out = warp(nhwc(x), d, padding)
+        assert out.is_contiguous(memory_format=torch.channels_last)
+        torch.testing.assert_close(out, warp(x, d, padding))
+    args = (nhwc(x).requires_grad_(), disp.requires_grad_())
+    assert torch.autograd.gradcheck(lambda a, d: warp(a, d, padding), args)
+
+
+def test_disparity_deform_conv2d_wide_nhwc_equals_the_generic_deformable_conv():
+    from esnet.ops import disparity_deform_conv2d
+
+    torch.manual_seed(2)
+    x = torch.randn(1, 16, 5, 10, dtype=torch.float64)
+    disp = torch.rand(1, 1, 5, 10, dtype=torch.float64) * 16 - 3
+    weight = torch.randn(16, 16, 3, 3, dtype=torch.float64)
+    reference = deform_conv2d(x, disparity_offsets(disp, 3), weight, padding=1)
+    out = disparity_deform_conv2d(nhwc(x), disp, nhwc(weight))
+    assert out.is_contiguous(memory_format=torch.channels_last)
+    torch.testing.assert_close(out, reference)
+    args = (nhwc(x).requires_grad_(), disp.requires_grad_(), nhwc(weight).requires_grad_())
+    assert torch.autograd.gradcheck(disparity_deform_conv2d, args)
