@@ -5,7 +5,7 @@ import torch
 from torch import nn
 
 from esnet.models import build_model, predict
-from esnet.models.blocks import IConv, upsample_to
+from esnet.models.blocks import IConv, cat_channels, upsample_to
 from esnet.models.matching import FMM, MaskFMM
 
 PAPER_PARAMS = {"fadnets": 71_982_720, "esnet": 71_988_768, "esnet_m": 72_268_487}
@@ -173,3 +173,24 @@ def test_fmm_gradient_is_finite_where_features_match_exactly():
     fr = torch.zeros(1, 4, 8, 16, requires_grad=True)
     FMM(1)(fl, fr, torch.zeros(1, 1, 4, 8)).sum().backward()
     assert torch.isfinite(fl.grad).all() and torch.isfinite(fr.grad).all()
+
+
+def test_cat_channels_equals_torch_cat_for_any_layouts_values_and_gradients():
+    torch.manual_seed(0)
+    nhwc = torch.channels_last
+    parts = [
+        torch.randn(2, 4, 3, 5).contiguous(memory_format=nhwc),
+        torch.randn(2, 1, 3, 5),
+        torch.randn(2, 3, 3, 5),  # NCHW
+        torch.randn(2, 2, 3, 5, dtype=torch.float64).contiguous(memory_format=nhwc),
+    ]
+    parts = [p.requires_grad_() for p in parts]
+    out = cat_channels(parts)
+    assert out.is_contiguous(memory_format=nhwc) and out.dtype == torch.float64
+    expected = torch.cat(parts, dim=1)
+    torch.testing.assert_close(out, expected)
+    grad = torch.randn_like(expected)
+    got = torch.autograd.grad(out, parts, grad)
+    want = torch.autograd.grad(expected, parts, grad)
+    for g, w in zip(got, want, strict=True):
+        torch.testing.assert_close(g, w)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -92,6 +94,23 @@ def predict(cin: int, cout: int = 1) -> nn.Conv2d:
 def upflow() -> nn.ConvTranspose2d:
     """Learned 2x upsampling of a 1-channel disparity map (values stay full-resolution pixels)."""
     return nn.ConvTranspose2d(1, 1, 4, 2, 1, bias=False)
+
+
+def cat_channels(tensors: list[torch.Tensor]) -> torch.Tensor:
+    """``torch.cat(tensors, dim=1)`` of ``(B, C_i, H, W)`` maps, as one channels_last map (any input layouts).
+
+    The decoder's concats join channels_last maps of 1 to 128 channels; torch.cat takes a slow path there (a
+    1-channel map is both layouts at once), 4-8x slower than copying each map into its channel slice of one NHWC
+    buffer: 49 vs 10 ms for ESNet's 103-channel concat at 288x480 on this machine.
+    """
+    B, _, H, W = tensors[0].shape
+    dtype = functools.reduce(torch.promote_types, (t.dtype for t in tensors))
+    out = tensors[0].new_empty(B, H, W, sum(t.shape[1] for t in tensors), dtype=dtype)
+    c = 0
+    for t in tensors:
+        out[..., c : c + t.shape[1]].copy_(t.permute(0, 2, 3, 1))
+        c += t.shape[1]
+    return out.permute(0, 3, 1, 2)
 
 
 def upsample_to(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:

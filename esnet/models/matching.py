@@ -12,7 +12,7 @@ from torch import nn
 
 from esnet.ops import DeformConv2d, disparity_deform_conv2d, local_correlation, warp
 
-from .blocks import upsample_to
+from .blocks import cat_channels, upsample_to
 
 RADIUS = 2
 CORR_CHANNELS = 2 * RADIUS + 1
@@ -34,7 +34,7 @@ class FMM(nn.Module):
         corr = F.leaky_relu(local_correlation(fl, warped, RADIUS), 0.1)
         # vector_norm, not sqrt(sum of squares): its gradient at a zero difference is 0, not inf (NaN weights).
         dist = torch.linalg.vector_norm(fl - warped, dim=1, keepdim=True)
-        return torch.cat([corr, dist], dim=1)
+        return cat_channels([corr, dist])
 
 
 class MaskFMM(nn.Module):

@@ -15,7 +15,7 @@ from torch import nn
 
 from esnet.ops import correlation
 
-from .blocks import Deconv, IConv, ResBlock, conv, init_weights, predict, upflow
+from .blocks import Deconv, IConv, ResBlock, cat_channels, conv, init_weights, predict, upflow
 from .matching import FMM, MaskFMM
 
 ARCHITECTURES = ("fadnets", "esnet", "esnet_m")
@@ -56,7 +56,7 @@ class Encoder(nn.Module):
         c3 = self.conv3(c2)
         c3_l, c3_r = c3[:b], c3[b:]
         corr = F.leaky_relu(correlation(c3_l, c3_r, MAX_CORR_DISP), 0.1)
-        c3_1 = self.conv3_1(torch.cat([corr, self.conv_redir(c3_l)], dim=1))
+        c3_1 = self.conv3_1(cat_channels([corr, self.conv_redir(c3_l)]))
         c4 = self.conv4(c3_1)
         c5 = self.conv5(c4)
         c6 = self.conv6(c5)
@@ -132,18 +132,13 @@ class StereoNet(nn.Module):
                 corr, mask_s = matcher(f["conv2_l"], f["conv2_r"], x, coarse, mask)
                 parts.append(corr)
                 masks.append(mask_s)
-            x = self.iconv[i](torch.cat([_nhwc(t) for t in parts], dim=1))
+            x = self.iconv[i](cat_channels(parts))
             out = self.pred[i](x)
             if out.shape[1] == 2:
                 out, mask = out[:, :1], out[:, 1:]
             disps.append(out)
         disps[-1] = F.relu(disps[-1])
         return StereoOutput(disparities=disps[::-1], mask_logits=masks[::-1] if masks else None)
-
-
-def _nhwc(x: torch.Tensor) -> torch.Tensor:
-    # A concat of mixed memory formats falls back to a slow path.
-    return x.contiguous(memory_format=torch.channels_last)
 
 
 def check_inputs(left: torch.Tensor, right: torch.Tensor, multiple: int = 1) -> None:
