@@ -32,8 +32,8 @@ __all__ = [
 
 PADDING_MODES = ("border", "zeros")
 
-# local_correlation uses the banded matmul of ``correlation`` from this many channels on; below it, plain broadcast
-# products (measured on this machine's CPU: the matmul wins 1.5-2x fwd+bwd at C >= 16, loses 2-3x at C = 3).
+# local_correlation uses a banded matmul from this many channels on; below it, per-channel plane products
+# (measured on this machine's CPU: the matmul wins 1.5-2x fwd+bwd at C >= 16, loses 2-3x at C = 3).
 _LOCAL_MATMUL_MIN_CHANNELS = 16
 
 
@@ -441,9 +441,6 @@ def _check_count(value: int, name: str, minimum: int) -> None:
 # ----------------------------------------------------------------------------------------------------------------
 
 
-_LOCAL_BLOCK_ELEMENTS = 1 << 20  # elements of one block's product in the NHWC local correlation (4 MB in fp32)
-
-
 def local_correlation(left: Tensor, right: Tensor, radius: int = 2) -> Tensor:
     """Two-sided 1-D correlation in a small window (ESNet's FMM, after warping the right features).
 
@@ -460,43 +457,36 @@ def local_correlation(left: Tensor, right: Tensor, radius: int = 2) -> Tensor:
     if radius == 0:
         return (left * right).mean(1, keepdim=True)
     C, W = left.shape[1], left.shape[-1]
-    if _is_nhwc(left) or _is_nhwc(right):
-        if C >= _LOCAL_MATMUL_MIN_CHANNELS:
-            # The banded matmul in the flat NHWC layout: 3-4x faster than 2R + 1 product-and-sum passes forward,
-            # about 8x forward + backward, at ESNet's 64x288x480 and 128x144x240.
-            return _flat_correlation(left, right, -radius, radius, _flat_block_width(W))
-        nhwc = torch.channels_last
-        return _local_passes_nhwc(left.contiguous(memory_format=nhwc), right.contiguous(memory_format=nhwc), radius)
     if C < _LOCAL_MATMUL_MIN_CHANNELS:
-        # Few channels (images): a matmul over C this short is no faster than plain products, so broadcast over the
-        # 2R + 1 shifted views at once; the (B, 2R + 1, C, H, W) product is small for small C.
-        shifted = F.pad(right, (radius, radius)).unfold(3, W, 1).permute(0, 3, 1, 2, 4)  # view m: r(x + m - R)
-        return (left.unsqueeze(1) * shifted).mean(2).flip(1)  # m = R - d
+        return _local_planes(left, right, radius)
+    if _is_nhwc(left) or _is_nhwc(right):
+        # The banded matmul in the flat NHWC layout: 3-4x faster than 2R + 1 product-and-sum passes forward,
+        # about 8x forward + backward, at ESNet's 64x288x480 and 128x144x240.
+        return _flat_correlation(left, right, -radius, radius, _flat_block_width(W))
     # With left shifted right by R and right zero-extended by R, channel k is the one-sided displacement k:
     # l'(x + R) . r'(x + R - k) = l(x) . r(x - (k - R)), and one-sided masking is exactly "x - d < 0".
     vol = correlation(F.pad(left, (radius, 0)), F.pad(right, (0, radius)), 2 * radius + 1)
     return vol[..., radius : radius + W]
 
 
-def _local_passes_nhwc(left: Tensor, right: Tensor, radius: int) -> Tensor:
-    """``local_correlation`` of channels_last maps with few channels (images): one product-and-channel-sum pass per
-    displacement over the overlapping columns, no copy of either map.
+def _local_planes(left: Tensor, right: Tensor, radius: int) -> Tensor:
+    """``local_correlation`` for few channels (images), any layout: per displacement, one multiply-add per channel
+    over whole planes (NCHW, a small copy for a channels_last image), on the overlapping columns only.
 
-    Rows go in blocks whose products stay in cache: one pass over a whole map writes and rereads a temporary as big
-    as the map per displacement, several times slower than the same work in 4 MB pieces.
+    A matmul over 3 channels is no faster than plain products, and channel reductions over an innermost axis of 3
+    (NHWC) run several times slower than plane arithmetic: 4 ms against 12 ms for a 576x960 image pair.
     """
     B, C, H, W = left.shape
-    lt, rt = left.permute(0, 2, 3, 1), right.permute(0, 2, 3, 1)  # contiguous (B, H, W, C) views
-    out = left.new_zeros(B, H, W, 2 * radius + 1)
-    rows = max(1, _LOCAL_BLOCK_ELEMENTS // (B * W * C))
-    for y in range(0, H, rows):
-        lb, rb = lt[:, y : y + rows], rt[:, y : y + rows]
-        for k in range(2 * radius + 1):
-            d = k - radius
-            lo, hi = max(d, 0), min(W, W + d)  # x - d must stay in [0, W)
-            if lo < hi:
-                out[:, y : y + rows, lo:hi, k] = (lb[:, :, lo:hi] * rb[:, :, lo - d : hi - d]).mean(-1)
-    return out.permute(0, 3, 1, 2)  # (B, 2R + 1, H, W), itself channels_last
+    lp, rp = left.contiguous(), right.contiguous()
+    out = lp.new_zeros(B, 2 * radius + 1, H, W)
+    for k in range(2 * radius + 1):
+        d = k - radius
+        lo, hi = max(d, 0), min(W, W + d)  # x - d must stay in [0, W)
+        if lo < hi:
+            acc = out[:, k, :, lo:hi]
+            for c in range(C):
+                acc.addcmul_(lp[:, c, :, lo:hi], rp[:, c, :, lo - d : hi - d])
+    return out.mul_(1.0 / C)
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -194,3 +194,20 @@ def test_cat_channels_equals_torch_cat_for_any_layouts_values_and_gradients():
     want = torch.autograd.grad(expected, parts, grad)
     for g, w in zip(got, want, strict=True):
         torch.testing.assert_close(g, w)
+
+
+@pytest.mark.parametrize("layout", [torch.contiguous_format, torch.channels_last])
+def test_channel_norm_equals_vector_norm_and_has_zero_gradient_at_zero(layout):
+    from esnet.models.matching import channel_norm
+
+    x = torch.randn(2, 3, 4, 5, dtype=torch.float64)
+    x[0, :, 1, 2] = 0  # e.g. an image matched by itself: the FMM's distance is 0 there
+    x = x.contiguous(memory_format=layout).requires_grad_()
+    ref = x.detach().clone().requires_grad_()
+    out, want = channel_norm(x), torch.linalg.vector_norm(ref, dim=1, keepdim=True)
+    torch.testing.assert_close(out, want)
+    grad = torch.randn_like(want)
+    (g,) = torch.autograd.grad(out, x, grad)
+    (gw,) = torch.autograd.grad(want, ref, grad)
+    torch.testing.assert_close(g, gw)
+    assert torch.all(g[0, :, 1, 2] == 0)

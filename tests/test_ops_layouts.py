@@ -41,20 +41,6 @@ def test_correlation_warp_and_deform_nhwc_equal_nchw():
     )
 
 
-def test_local_correlation_nhwc_in_row_blocks_equals_one_pass(monkeypatch):
-    """Large maps go in row blocks (a block of 2 rows here, with a ragged last one): same values, same gradients."""
-    import esnet.ops as ops
-
-    torch.manual_seed(0)
-    left, right = torch.randn(2, 4, 7, 9, dtype=torch.float64), torch.randn(2, 4, 7, 9, dtype=torch.float64)
-    whole = local_correlation(nhwc(left), nhwc(right), 2)
-    monkeypatch.setattr(ops, "_LOCAL_BLOCK_ELEMENTS", 2 * 2 * 9 * 4)  # rows = 2 for B=2, W=9, C=4
-    torch.testing.assert_close(local_correlation(nhwc(left), nhwc(right), 2), whole)
-    torch.testing.assert_close(whole, local_correlation(left, right, 2))
-    a, b = nhwc(left).requires_grad_(), nhwc(right).requires_grad_()
-    assert torch.autograd.gradcheck(lambda x, y: local_correlation(x, y, 2), (a, b))
-
-
 @pytest.mark.parametrize("kernel", [1, 3, 5])
 def test_disparity_deform_conv2d_equals_the_generic_deformable_conv(kernel):
     """ESNet-M's warp: a plain conv + 1-D interpolation must equal deform_conv2d with offsets (0, -d) for every

@@ -32,9 +32,17 @@ class FMM(nn.Module):
         disp = upsample_to(coarse, fl) / 2**self.scale
         warped = warp(fr, disp, padding="border")
         corr = F.leaky_relu(local_correlation(fl, warped, RADIUS), 0.1)
-        # vector_norm, not sqrt(sum of squares): its gradient at a zero difference is 0, not inf (NaN weights).
-        dist = torch.linalg.vector_norm(fl - warped, dim=1, keepdim=True)
-        return cat_channels([corr, dist])
+        return cat_channels([corr, channel_norm(fl - warped)])
+
+
+def channel_norm(x: torch.Tensor) -> torch.Tensor:
+    """L2 norm over channels, (B, 1, H, W); its gradient where x is all zero is 0, not NaN (as vector_norm's)."""
+    if x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous():
+        return torch.linalg.vector_norm(x, dim=1, keepdim=True)
+    # vector_norm over dim 1 of an NCHW map takes a slow path here: 100 ms against 1 ms for 3x576x960.
+    sq = x.square().sum(1, keepdim=True)
+    some = sq > 0
+    return torch.where(some, torch.where(some, sq, 1.0).sqrt(), 0.0)
 
 
 class MaskFMM(nn.Module):

@@ -113,10 +113,10 @@ class StereoNet(nn.Module):
 
     def forward(self, left: torch.Tensor, right: torch.Tensor) -> StereoOutput:
         check_inputs(left, right, multiple=64)
-        left, right = (x.contiguous(memory_format=torch.channels_last) for x in (left, right))
-        f = self.encoder(left, right)
+        f = self.encoder(*(x.contiguous(memory_format=torch.channels_last) for x in (left, right)))
         skips = [f["conv5_1"], f["conv4_1"], f["conv3_1"], f["conv2_l"], f["conv1_l"], left]
-        # Features matched by ESNet's FMM at scales 2, 1, 0.
+        # Features matched by ESNet's FMM at scales 2, 1, 0. The images go in the layout given: 3-channel maps are
+        # warped and correlated as planes (NCHW), so NHWC copies of them would only be copied back.
         fmm_pairs = {2: (f["conv2_l"], f["conv2_r"]), 1: (f["conv1_l"], f["conv1_r"]), 0: (left, right)}
         x = f["conv6_1"]
         disps = [self.pred6(x)]
