@@ -98,39 +98,43 @@ def set_floor(row: dict, floor_gflops: float) -> dict:
 
 
 def bench_correlation(device, floor_gflops, repeats):
+    """The correlation op against its per-displacement loop, on NCHW maps and on channels_last maps (the layout
+    the models call it with); the loop runs on NCHW."""
     b, c, h, w, d = 4, 256, 48, 96, 40
     torch.manual_seed(0)
     left = torch.randn(b, c, h, w, device=device, requires_grad=True)
     right = torch.randn(b, c, h, w, device=device, requires_grad=True)
-    with torch.no_grad():
-        fast_ms = median_ms(lambda: correlation(left, right, d), device, repeats)
-        loop_ms = median_ms(lambda: correlation_loop(left, right, d), device, repeats)
     grad = torch.randn(b, d, h, w, device=device)
 
-    def fwd_bwd(fn):
-        out = fn(left, right, d)
-        return torch.autograd.grad(out, (left, right), grad)
+    def fwd_bwd(fn, x, y):
+        out = fn(x, y, d)
+        return torch.autograd.grad(out, (x, y), grad)
 
-    fast_fb = median_ms(lambda: fwd_bwd(correlation), device, repeats)
-    loop_fb = median_ms(lambda: fwd_bwd(correlation_loop), device, repeats)
     with torch.no_grad():
-        diff = (correlation(left, right, d) - correlation_loop(left, right, d)).abs().max().item()
-    grad_diff = max(
-        (a - b_).abs().max().item() for a, b_ in zip(fwd_bwd(correlation), fwd_bwd(correlation_loop), strict=True)
-    )
+        loop_ms = median_ms(lambda: correlation_loop(left, right, d), device, repeats)
+        reference = correlation_loop(left, right, d)
+    loop_fb = median_ms(lambda: fwd_bwd(correlation_loop, left, right), device, repeats)
+    reference_grads = fwd_bwd(correlation_loop, left, right)
     floor_ms = 2 * b * d * c * h * w / (floor_gflops * 1e6)
-    return {
-        "shape": [b, c, h, w, d],
-        "fast_ms": fast_ms,
-        "loop_ms": loop_ms,
-        "speedup": loop_ms / fast_ms,
-        "floor_ms": floor_ms,
-        "ratio_to_floor": fast_ms / floor_ms,
-        "fwd_bwd_fast_ms": fast_fb,
-        "fwd_bwd_loop_ms": loop_fb,
-        "max_abs_diff": diff,
-        "max_abs_grad_diff": grad_diff,
-    }
+    result = {"shape": [b, c, h, w, d], "loop_ms": loop_ms, "fwd_bwd_loop_ms": loop_fb, "floor_ms": floor_ms}
+    nhwc = torch.channels_last
+    for layout, (x, y) in {
+        "nchw": (left, right),
+        "nhwc": tuple(t.detach().contiguous(memory_format=nhwc).requires_grad_() for t in (left, right)),
+    }.items():
+        with torch.no_grad():
+            fast_ms = median_ms(lambda: correlation(x, y, d), device, repeats)  # noqa: B023
+            diff = (correlation(x, y, d) - reference).abs().max().item()
+        grads = fwd_bwd(correlation, x, y)
+        result[layout] = {
+            "fast_ms": fast_ms,
+            "speedup": loop_ms / fast_ms,
+            "ratio_to_floor": fast_ms / floor_ms,
+            "fwd_bwd_fast_ms": median_ms(lambda: fwd_bwd(correlation, x, y), device, repeats),  # noqa: B023
+            "max_abs_diff": diff,
+            "max_abs_grad_diff": max((g - r).abs().max().item() for g, r in zip(grads, reference_grads, strict=True)),
+        }
+    return result
 
 
 def main(argv=None) -> dict:
@@ -180,11 +184,16 @@ def main(argv=None) -> dict:
         c = bench_correlation(device, floor, args.repeats)
         results["correlation"] = c
         print(
-            f"\ncorrelation {c['shape']} (B, C, H, W, D): {c['fast_ms']:.2f} ms vs loop {c['loop_ms']:.2f} ms "
-            f"({c['speedup']:.1f}x), floor {c['floor_ms']:.2f} ms (ratio {c['ratio_to_floor']:.2f}); "
-            f"fwd+bwd {c['fwd_bwd_fast_ms']:.2f} vs {c['fwd_bwd_loop_ms']:.2f} ms; "
-            f"max |diff| {c['max_abs_diff']:.1e}, grads {c['max_abs_grad_diff']:.1e}"
+            f"\ncorrelation {c['shape']} (B, C, H, W, D): loop {c['loop_ms']:.2f} ms "
+            f"(fwd+bwd {c['fwd_bwd_loop_ms']:.1f}), floor {c['floor_ms']:.2f} ms"
         )
+        for layout in ("nchw", "nhwc"):
+            r = c[layout]
+            print(
+                f"  {layout}: {r['fast_ms']:.2f} ms ({r['speedup']:.1f}x the loop, {r['ratio_to_floor']:.2f}x the "
+                f"floor); fwd+bwd {r['fwd_bwd_fast_ms']:.2f} ms; max |diff| {r['max_abs_diff']:.1e}, "
+                f"grads {r['max_abs_grad_diff']:.1e}"
+            )
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
     return results
