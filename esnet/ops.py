@@ -474,19 +474,44 @@ def _local_planes(left: Tensor, right: Tensor, radius: int) -> Tensor:
     over whole planes (NCHW, a small copy for a channels_last image), on the overlapping columns only.
 
     A matmul over 3 channels is no faster than plain products, and channel reductions over an innermost axis of 3
-    (NHWC) run several times slower than plane arithmetic: 4 ms against 12 ms for a 576x960 image pair.
+    (NHWC) run several times slower than plane arithmetic: 4 ms against 12 ms for a 576x960 image pair. The
+    backward is written out too: autograd through the in-place accumulation would clone the output per step.
     """
-    B, C, H, W = left.shape
-    lp, rp = left.contiguous(), right.contiguous()
-    out = lp.new_zeros(B, 2 * radius + 1, H, W)
-    for k in range(2 * radius + 1):
-        d = k - radius
-        lo, hi = max(d, 0), min(W, W + d)  # x - d must stay in [0, W)
-        if lo < hi:
+    return _LocalPlanes.apply(left.contiguous(), right.contiguous(), radius)
+
+
+def _shifts(W: int, radius: int) -> list[tuple[int, int, int, int]]:
+    """``(channel k, d, lo, hi)`` for ``d = -R .. R``: columns ``lo .. hi - 1`` have their partner ``x - d``."""
+    spans = [(k, k - radius, max(k - radius, 0), min(W, W + k - radius)) for k in range(2 * radius + 1)]
+    return [(k, d, lo, hi) for k, d, lo, hi in spans if lo < hi]
+
+
+class _LocalPlanes(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, lp: Tensor, rp: Tensor, radius: int) -> Tensor:  # type: ignore[override]
+        B, C, H, W = lp.shape
+        out = lp.new_zeros(B, 2 * radius + 1, H, W)
+        for k, d, lo, hi in _shifts(W, radius):
             acc = out[:, k, :, lo:hi]
             for c in range(C):
                 acc.addcmul_(lp[:, c, :, lo:hi], rp[:, c, :, lo - d : hi - d])
-    return out.mul_(1.0 / C)
+        ctx.save_for_backward(lp, rp)
+        ctx.radius = radius
+        return out.mul_(1.0 / C)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad: Tensor):  # type: ignore[override]
+        lp, rp = ctx.saved_tensors
+        C, W = lp.shape[1], lp.shape[-1]
+        g = grad.contiguous() * (1.0 / C)
+        gl, gr = torch.zeros_like(lp), torch.zeros_like(rp)
+        for k, d, lo, hi in _shifts(W, ctx.radius):
+            gk = g[:, k, :, lo:hi]
+            for c in range(C):
+                gl[:, c, :, lo:hi].addcmul_(gk, rp[:, c, :, lo - d : hi - d])
+                gr[:, c, :, lo - d : hi - d].addcmul_(gk, lp[:, c, :, lo:hi])
+        return gl, gr, None
 
 
 # ----------------------------------------------------------------------------------------------------------------

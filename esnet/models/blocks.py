@@ -101,16 +101,32 @@ def cat_channels(tensors: list[torch.Tensor]) -> torch.Tensor:
 
     The decoder's concats join channels_last maps of 1 to 128 channels; torch.cat takes a slow path there (a
     1-channel map is both layouts at once), 4-8x slower than copying each map into its channel slice of one NHWC
-    buffer: 49 vs 10 ms for ESNet's 103-channel concat at 288x480 on this machine.
+    buffer: 49 vs 10 ms for ESNet's 103-channel concat at 288x480 on this machine. The backward hands each input
+    its slice of the gradient (autograd through the slice copies would clone the whole buffer per input).
     """
-    B, _, H, W = tensors[0].shape
-    dtype = functools.reduce(torch.promote_types, (t.dtype for t in tensors))
-    out = tensors[0].new_empty(B, H, W, sum(t.shape[1] for t in tensors), dtype=dtype)
-    c = 0
-    for t in tensors:
-        out[..., c : c + t.shape[1]].copy_(t.permute(0, 2, 3, 1))
-        c += t.shape[1]
-    return out.permute(0, 3, 1, 2)
+    return _CatChannels.apply(*tensors)
+
+
+class _CatChannels(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, *tensors: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        B, _, H, W = tensors[0].shape
+        dtype = functools.reduce(torch.promote_types, (t.dtype for t in tensors))
+        out = tensors[0].new_empty(B, H, W, sum(t.shape[1] for t in tensors), dtype=dtype)
+        c = 0
+        for t in tensors:
+            out[..., c : c + t.shape[1]].copy_(t.permute(0, 2, 3, 1))
+            c += t.shape[1]
+        ctx.splits = [(t.shape[1], t.dtype) for t in tensors]
+        return out.permute(0, 3, 1, 2)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):  # type: ignore[override]
+        grads, c = [], 0
+        for n, dtype in ctx.splits:
+            grads.append(grad[:, c : c + n].to(dtype))
+            c += n
+        return tuple(grads)
 
 
 def upsample_to(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
