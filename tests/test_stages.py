@@ -2,6 +2,7 @@
 checkpoint fallback, 2-process DDP, and config validation."""
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -62,6 +63,16 @@ def test_train_runs_rounds_validates_and_leaves_a_self_describing_checkpoint(tmp
     lrs = [v for _, k, v in ctx.metrics if k == "train/lr"]
     assert lrs == pytest.approx([1e-4, 1e-4, 1e-4, 5e-5, 1e-4, 1e-4, 1e-4])  # halved in epoch 2, restarted in round 2
     assert [s for s, k, _ in ctx.metrics if k == "val/epe"] == [4, 7]  # after each round
+
+
+@pytest.mark.parametrize("arch", ["fadnets", "esnet", "esnet_m"])
+def test_train_with_bf16_autocast_runs_for_every_model(tmp_path, sf_root, arch):
+    # `amp: bf16`: the convolutions answer in bf16 while warps and resizes stay fp32; the FMMs once refused the mix.
+    ctx = context(tmp_path, sf_root, config=TRAIN | {"amp": "bf16"}, arch=arch)
+    result = get_kind("train").run(ctx)
+    losses = [v for _, k, v in ctx.metrics if k == "train/loss"]
+    assert len(losses) == 7 and all(map(math.isfinite, losses))
+    load_model(result.checkpoint)
 
 
 def test_interrupted_stage_resumes_to_bitwise_equal_weights(tmp_path, sf_root):

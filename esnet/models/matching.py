@@ -30,9 +30,15 @@ class FMM(nn.Module):
     def forward(self, fl: torch.Tensor, fr: torch.Tensor, coarse: torch.Tensor) -> torch.Tensor:
         """fl, fr: (B, C, H, W) at scale s; coarse: pr_{s+1} (B, 1, H/2, W/2). Returns (B, 6, H, W)."""
         disp = upsample_to(coarse, fl) / 2**self.scale
-        warped = warp(fr, disp, padding="border")
+        fl, warped = _one_dtype(fl, warp(fr, disp, padding="border"))
         corr = F.leaky_relu(local_correlation(fl, warped, RADIUS), 0.1)
         return cat_channels([corr, channel_norm(fl - warped)])
+
+
+def _one_dtype(a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Under bf16 autocast the convolutions answer in bf16 while the warps and resizes stay fp32: match them."""
+    dtype = torch.promote_types(a.dtype, b.dtype)
+    return a.to(dtype), b.to(dtype)
 
 
 def channel_norm(x: torch.Tensor) -> torch.Tensor:
@@ -88,5 +94,5 @@ class MaskFMM(nn.Module):
         # = self.deform(fr, disparity_offsets(disp, 3)), exactly, as a plain conv plus a 1-D warp (see the op).
         warped = disparity_deform_conv2d(fr, disp, self.deform.weight)
         warped = F.leaky_relu(warped * torch.sigmoid(mask) + self.mu(feat), 0.1)
-        corr = F.leaky_relu(local_correlation(fl, warped, RADIUS), 0.1)
+        corr = F.leaky_relu(local_correlation(*_one_dtype(fl, warped), RADIUS), 0.1)
         return corr, mask
