@@ -562,7 +562,7 @@ def _sample_rows(x: Tensor, px: Tensor, padding: str) -> Tensor:
     if padding == "border":
         px = px.clamp(0, Wx - 1)
     x0 = px.floor()
-    a = (px - x0).reshape(-1, 1)
+    a = (px - x0).reshape(-1, 1).to(x.dtype)  # the weights in the precision of the samples, as grid_sample
     i0 = x0.long()
     base = (torch.arange(B * H, device=x.device) * Wx).view(B, H, 1)
     flat = x.permute(0, 2, 3, 1).reshape(B * H * Wx, C)

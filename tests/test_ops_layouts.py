@@ -87,3 +87,13 @@ def test_disparity_deform_conv2d_wide_nhwc_equals_the_generic_deformable_conv():
     torch.testing.assert_close(out, reference)
     args = (nhwc(x).requires_grad_(), disp.requires_grad_(), nhwc(weight).requires_grad_())
     assert torch.autograd.gradcheck(disparity_deform_conv2d, args)
+
+
+def test_warp_of_wide_nhwc_bf16_maps_takes_fp32_disparities():
+    torch.manual_seed(3)
+    x = torch.randn(1, 16, 4, 9)
+    disp = torch.rand(1, 1, 4, 9) * 6
+    for padding in ("border", "zeros"):
+        out = warp(nhwc(x).bfloat16(), disp, padding)
+        assert out.dtype == torch.bfloat16
+        torch.testing.assert_close(out.float(), warp(x, disp, padding), atol=0.05, rtol=0.02)
