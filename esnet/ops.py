@@ -108,12 +108,13 @@ def _band_correlation(left: Tensor, right: Tensor, D: int, Wb: int | None = None
     ``Wb`` (row block width) defaults to the layout's best.
     """
     W = left.shape[-1]
-    if _is_nhwc(left) or _is_nhwc(right):
+    if is_nhwc(left) or is_nhwc(right):
         return _flat_correlation(left, right, 0, D - 1, Wb or _flat_block_width(W))
     return _BandCorrelation.apply(left.contiguous(), right.contiguous(), D, Wb or _block_width(W, D))
 
 
-def _is_nhwc(x: Tensor) -> bool:
+def is_nhwc(x: Tensor) -> bool:
+    """True for a channels_last map that is not also plain contiguous (1-channel and 1x1 maps are both)."""
     return x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous()
 
 
@@ -459,7 +460,7 @@ def local_correlation(left: Tensor, right: Tensor, radius: int = 2) -> Tensor:
     C, W = left.shape[1], left.shape[-1]
     if C < _LOCAL_MATMUL_MIN_CHANNELS:
         return _local_planes(left, right, radius)
-    if _is_nhwc(left) or _is_nhwc(right):
+    if is_nhwc(left) or is_nhwc(right):
         # The banded matmul in the flat NHWC layout: 3-4x faster than 2R + 1 product-and-sum passes forward,
         # about 8x forward + backward, at ESNet's 64x288x480 and 128x144x240.
         return _flat_correlation(left, right, -radius, radius, _flat_block_width(W))
@@ -543,11 +544,7 @@ _ROW_GATHER_MIN_CHANNELS = 16
 
 
 def _rows_path(x: Tensor) -> bool:
-    return x.device.type == "cpu" and x.shape[1] >= _ROW_GATHER_MIN_CHANNELS and _is_nhwc(x)
-
-
-def _columns(W: int, like: Tensor) -> Tensor:
-    return torch.arange(W, device=like.device, dtype=like.dtype)
+    return x.device.type == "cpu" and x.shape[1] >= _ROW_GATHER_MIN_CHANNELS and is_nhwc(x)
 
 
 def _sample_rows(x: Tensor, px: Tensor, padding: str) -> Tensor:
@@ -588,9 +585,7 @@ def _layout_of(x: Tensor, out: Tensor) -> Tensor:
     """`out` (grid_sample's NCHW answer) in x's layout when x is channels_last: the FMMs multiply it with
     channels_last features several times, and a mixed-layout product reads one side across strides. One copy
     back is cheaper than those strided reads."""
-    if x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous():
-        return out.contiguous(memory_format=torch.channels_last)
-    return out
+    return out.contiguous(memory_format=torch.channels_last) if is_nhwc(x) else out
 
 
 def warp(x: Tensor, disparity: Tensor, padding: str = "border") -> Tensor:
@@ -613,10 +608,9 @@ def warp(x: Tensor, disparity: Tensor, padding: str = "border") -> Tensor:
         raise ValueError(
             f"warp: expected disparity of shape {(B, 1, H, W)} for x {tuple(x.shape)}, got {tuple(disparity.shape)}"
         )
-    if _rows_path(x):
-        return _sample_rows(x, _columns(W, disparity) - disparity[:, 0], padding)
     xs, ys = _pixel_grid(B, H, W, disparity)
-    return _layout_of(x, _sample(x, xs - disparity[:, 0], ys, padding))
+    px = xs - disparity[:, 0]
+    return _sample_rows(x, px, padding) if _rows_path(x) else _layout_of(x, _sample(x, px, ys, padding))
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -707,10 +701,9 @@ def disparity_deform_conv2d(x: Tensor, disparity: Tensor, weight: Tensor) -> Ten
         raise ValueError(f"disparity_deform_conv2d: expected disparity {(B, 1, H, W)}, got {tuple(disparity.shape)}")
     r = K // 2
     q = F.conv2d(x, weight, padding=(r, 2 * r))  # columns -r .. W - 1 + r of the zero-padded convolution
-    if _rows_path(q):
-        return _sample_rows(q, _columns(W, disparity) - disparity[:, 0] + r, "zeros")
     xs, ys = _pixel_grid(B, H, W, disparity)
-    return _layout_of(x, _sample(q, xs - disparity[:, 0] + r, ys, "zeros"))
+    px = xs - disparity[:, 0] + r
+    return _sample_rows(q, px, "zeros") if _rows_path(q) else _layout_of(x, _sample(q, px, ys, "zeros"))
 
 
 class DeformConv2d(nn.Module):

@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from esnet.ops import DeformConv2d, disparity_deform_conv2d, local_correlation, warp
+from esnet.ops import DeformConv2d, disparity_deform_conv2d, is_nhwc, local_correlation, warp
 
 from .blocks import cat_channels, upsample_to
 
@@ -43,7 +43,7 @@ def _one_dtype(a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Te
 
 def channel_norm(x: torch.Tensor) -> torch.Tensor:
     """L2 norm over channels, (B, 1, H, W); its gradient where x is all zero is 0, not NaN (as vector_norm's)."""
-    if x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous():
+    if is_nhwc(x):
         return torch.linalg.vector_norm(x, dim=1, keepdim=True)
     # vector_norm over dim 1 of an NCHW map takes a slow path here: 100 ms against 1 ms for 3x576x960.
     sq = x.square().sum(1, keepdim=True)
