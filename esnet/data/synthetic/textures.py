@@ -1,0 +1,149 @@
+"""Textures: cheap random noise, band-limited pyramids and fields, colour helpers and the style painters."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import cv2
+import numpy as np
+
+_F32 = np.float32
+
+# paint(rng, u (1, w), v (h, 1)) -> texture (h, w, 3) float32 at left-image coordinates.
+Painter = Callable[[np.random.Generator, np.ndarray, np.ndarray], np.ndarray]
+
+
+def _uniform01(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
+    """Uniform [0, 1) on 256 levels, float32, drawn as random bytes (several times cheaper than floats)."""
+    n = np.frombuffer(rng.bytes(int(np.prod(shape))), np.uint8).reshape(shape)
+    return cv2.addWeighted(n, 1 / 256, n, 0.0, 0.5 / 256, dtype=cv2.CV_32F).reshape(shape)
+
+
+def _white(rng: np.random.Generator, shape: tuple[int, ...], std: float) -> np.ndarray:
+    """Zero-mean uniform white noise of the given std, float32 (256 levels; once smoothed into textures or
+    added to a rendered image, as good as Gaussian noise for matching purposes, and much cheaper)."""
+    n = np.frombuffer(rng.bytes(int(np.prod(shape))), np.uint8).reshape(shape)
+    scale = std / np.sqrt((256**2 - 1) / 12)  # uniform on {0..255}: mean 127.5, std sqrt((256^2 - 1) / 12)
+    return cv2.addWeighted(n, scale, n, 0.0, -127.5 * scale, dtype=cv2.CV_32F).reshape(shape)
+
+
+def _pyramid(rng: np.random.Generator, h: int, w: int, amps: tuple[float, ...], ch: int = 1) -> np.ndarray:
+    """Sum of smooth random octaves (h, w, ch) float32; amps[l - 1] = std of the octave with ~2**l px features.
+
+    Built coarse to fine with Gaussian pyramid up-sampling (fast, smooth and band-limited, so resampling it
+    by linear interpolation in the other view is faithful).
+    """
+    sizes = [(h, w)]
+    for _ in amps:
+        sizes.append(((sizes[-1][0] + 1) // 2, (sizes[-1][1] + 1) // 2))
+    acc = None
+    for lev in range(len(amps), 0, -1):
+        hh, ww = sizes[lev]
+        if amps[lev - 1] > 0:
+            # One pyrUp of white noise leaves std ~0.5 whatever follows, hence the factor 2.
+            n = _white(rng, (hh, ww, ch), 2.0 * amps[lev - 1])
+            acc = n if acc is None else acc + n
+        elif acc is None:
+            continue
+        acc = cv2.pyrUp(acc, dstsize=(sizes[lev - 1][1], sizes[lev - 1][0])).reshape(sizes[lev - 1] + (ch,))
+    return np.zeros((h, w, ch), _F32) if acc is None else acc
+
+
+def _field(rng: np.random.Generator, h: int, w: int, cell: float, ch: int = 1) -> np.ndarray:
+    """Smooth zero-mean, unit-std random field (h, w, ch) float32 with features about `cell` px wide."""
+    lev = max(1, int(round(np.log2(max(cell, 2.0)))))
+    return _pyramid(rng, h, w, (0.0,) * (lev - 1) + (1.0,), ch)
+
+
+def _colour(rng: np.random.Generator, lo: float = 25, hi: float = 230) -> np.ndarray:
+    return rng.uniform(lo, hi, 3).astype(_F32)
+
+
+# numpy is slow at broadcasting over a trailing axis of 3; OpenCV handles channels natively, so the helpers
+# below build and combine colour images with cv2 calls.
+
+
+def _affine3(planes: np.ndarray, M) -> np.ndarray:
+    """Colour image (h, w, 3): out_k = sum_j M[k, j] * planes_j + M[k, 3] for planes (h, w, 3), M (3, 4)."""
+    return cv2.transform(planes, np.asarray(M, _F32))
+
+
+def _affine1(m: np.ndarray, scale, offset) -> np.ndarray:
+    """Colour image (h, w, 3) = scale (3,) * m (h, w) + offset (3,)."""
+    # cv2.transform is only fast for square channel maps, hence 3 -> 3 on a replicated plane.
+    return _affine3(_c3(m), np.hstack([np.diag(np.broadcast_to(scale, 3)), np.reshape(offset, (3, 1))]))
+
+
+def _c3(m: np.ndarray) -> np.ndarray:
+    """(h, w) float32 -> (h, w, 3) contiguous copy per channel."""
+    m = np.ascontiguousarray(m, _F32)
+    return cv2.merge([m, m, m])
+
+
+def _paste(dst: np.ndarray, src: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """dst with src copied in where mask (h, w) bool is True (in place)."""
+    return cv2.copyTo(src, mask.astype(np.uint8), dst)
+
+
+def _noise_texture(rng, u, v, base=None, amp: float = 12.0, levels: int = 6, chroma: float = 0.35, tilt=None):
+    """Multi-octave coloured noise around a base colour (natural-looking texture); amp ~ std per octave.
+
+    tilt: log-slope of the octave stds per octave (< 0: grainy, > 0: blotchy); random in +-0.25 by default.
+    """
+    h, w = v.shape[0], u.shape[1]
+    base = _colour(rng) if base is None else np.asarray(base, _F32)
+    tilt = rng.uniform(-0.25, 0.25) if tilt is None else tilt
+    amps = tuple(amp * float(np.exp(tilt * (lev - levels / 2))) for lev in range(1, levels + 1))
+    n = _pyramid(rng, h, w, amps, 3)
+    # Mostly luminance (all channels together, tinted) plus some independent chroma.
+    tint = rng.uniform(0.6, 1.4, 3)
+    mix = np.outer(tint, np.ones(3)) / np.sqrt(3) * (1 - chroma) + np.eye(3) * chroma
+    return _affine3(n, np.hstack([mix, base[:, None]]))
+
+
+def _weak_texture(rng, u, v):
+    """Nearly uniform colour with a faint smooth variation (weakly textured, hard to match)."""
+    h, w = v.shape[0], u.shape[1]
+    lum = _pyramid(rng, h, w, (0.6, 0.4, 0.3, 0.5, 1.0, 1.5))
+    amp = rng.uniform(0.7, 2.0)
+    return _affine1(lum[..., 0], amp, _colour(rng))
+
+
+def _periodic(rng, u, v, checker: bool, scale: float):
+    """Smoothed stripes or checkerboard of two colours (repetitive pattern), period ~5-24 px * scale."""
+    period = rng.uniform(5, 24) * max(scale, 0.4)
+    th = rng.uniform(0, np.pi)
+    cu, su = np.cos(th), np.sin(th)
+    p = (u * cu + v * su) * _F32(2 * np.pi / period)
+    wave = np.sin(p + _F32(rng.uniform(0, 6.3)))
+    if checker:
+        q = (v * cu - u * su) * _F32(2 * np.pi / (period * rng.uniform(0.7, 1.4)))
+        wave *= np.sin(q + _F32(rng.uniform(0, 6.3)))
+    sharp = rng.uniform(1.5, 4.0)
+    # A clipped sine: soft-edged (a few px ramps), so both views resample it faithfully.
+    m = np.clip(wave * _F32(sharp), -1, 1) * _F32(0.5) + _F32(0.5)
+    c1, c2 = _colour(rng), _colour(rng)
+    tex = _affine1(m, c2 - c1, c1)
+    return tex + _F32(3.0) * _field(rng, m.shape[0], m.shape[1], 2, 3)
+
+
+def _shading(rng, tex, u, v):
+    """A smooth brightness gradient (lighting baked into the texture: identical in both views)."""
+    h, w = tex.shape[:2]
+    gx, gy = rng.uniform(-0.3, 0.3, 2)
+    un = (u - u.mean()) * _F32(gx / max(w, 1))
+    vn = (v - v.mean()) * _F32(gy / max(h, 1))
+    return tex * _c3(1 + un + vn)
+
+
+def _style_painter(style: str, scale: float) -> Painter:
+    def paint(rng, u, v):
+        if style == "noise":
+            tex = _noise_texture(rng, u, v, amp=rng.uniform(6, 16))
+        elif style == "weak":
+            tex = _weak_texture(rng, u, v)
+        else:
+            tex = _periodic(rng, u, v, checker=style == "checker", scale=scale)
+        return _shading(rng, tex, u, v)
+
+    return paint
