@@ -1,4 +1,5 @@
-"""Scoring a model on a dataset: the metrics loop shared by validation during training and the `evaluate` kind."""
+"""Scoring a model on a dataset: the metrics loop shared by validation during training and the `evaluate` kind
+(networks, and the classical SGBM baseline)."""
 
 from __future__ import annotations
 
@@ -37,6 +38,17 @@ def predictions(model: nn.Module, dataset, device: torch.device, max_pairs: int 
         pred = predict(model, left, right)
         vis = None if pred.visibility is None else pred.visibility[0, 0].float().cpu().numpy()
         yield PairResult(raw, pred.disparity[0, 0].float().cpu().numpy(), vis)
+
+
+def sgbm_predictions(dataset, params=None, max_pairs: int | None = None) -> Iterator[PairResult]:
+    """OpenCV StereoSGBM (esnet.classical, holes filled) on every pair (the first `max_pairs`), from the raw
+    uint8 images; scored by `score` exactly as a network's predictions are."""
+    from esnet.classical import sgbm_disparity
+
+    n = len(dataset) if max_pairs is None else min(max_pairs, len(dataset))
+    for i in range(n):
+        raw = dataset[i]
+        yield PairResult(raw, sgbm_disparity(raw["left"], raw["right"], params), None)
 
 
 def score(results, max_disp: float | None = None) -> dict[str, float]:

@@ -13,7 +13,7 @@ from esnet.losses import UnsupervisedLossConfig, supervised_loss, unsupervised_l
 from esnet.models import build_model, load_model
 
 from .base import StageContext, StageResult, StageStopped, register
-from .evaluation import predictions, score, visualize_pair
+from .evaluation import predictions, score, sgbm_predictions, visualize_pair
 from .kinds_config import (
     BenchmarkConfig,
     EvaluateConfig,
@@ -82,17 +82,21 @@ def _model_for(ctx: StageContext, device: torch.device):
 
 @register
 class Evaluate:
-    """KITTI-devkit metrics over a dataset split, a few visualisations, and ESNet-M's mask quality."""
+    """KITTI-devkit metrics over a dataset split, a few visualisations, and ESNet-M's mask quality; of the
+    stage's network, or (`method: sgbm`) of OpenCV's StereoSGBM, scored the same way."""
 
     name = "evaluate"
     Config = EvaluateConfig
     trains = False
 
     def run(self, ctx: StageContext) -> StageResult:
-        cfg = ctx.config
+        cfg: EvaluateConfig = ctx.config
         started = time.perf_counter()
-        device = set_up(cfg.runtime, ctx.seed)
-        model = _model_for(ctx, device)
+        if cfg.method == "sgbm":  # the classical baseline: no weights, no device
+            results = sgbm_predictions(ctx.dataset(cfg.data), cfg.sgbm.params(), cfg.max_pairs)
+        else:
+            device = set_up(cfg.runtime, ctx.seed)
+            results = predictions(_model_for(ctx, device), ctx.dataset(cfg.data), device, cfg.max_pairs)
         folder = ctx.work_dir / "visualizations"
         artifacts: list[Path] = []
 
@@ -104,7 +108,7 @@ class Evaluate:
                     artifacts.append(visualize_pair(r, folder, i))
                 yield r
 
-        metrics = score(with_pictures(predictions(model, ctx.dataset(cfg.data), device, cfg.max_pairs)))
+        metrics = score(with_pictures(results))
         ctx.log_metrics({f"eval/{k}": v for k, v in metrics.items()}, 0)
         return StageResult(None, metrics, time.perf_counter() - started, artifacts)
 

@@ -122,11 +122,63 @@ class PretrainConfig(_Optimisation):
         )
 
 
+class SGBMConfig(Strict):
+    """OpenCV StereoSGBM (MODE_HH) parameters of `method: sgbm`; defaults: esnet.classical's reference.
+    `p1`/`p2` unset: 8 * 3 * block_size**2 and 32 * 3 * block_size**2."""
+
+    num_disparities: Annotated[int, Field(ge=16, le=1024, multiple_of=16)] = 128
+    block_size: Annotated[int, Field(ge=1, le=31)] = 3
+    p1: Annotated[int, Field(ge=0)] | None = None
+    p2: Annotated[int, Field(gt=0)] | None = None
+    min_disparity: Annotated[int, Field(ge=0, le=1024)] = 0
+    uniqueness_ratio: Annotated[int, Field(ge=0, le=100)] = 10
+    speckle_window_size: Annotated[int, Field(ge=0)] = 100
+    speckle_range: Annotated[int, Field(ge=0)] = 32
+    disp12_max_diff: int = 1
+    pre_filter_cap: Annotated[int, Field(ge=1, le=63)] = 63
+
+    @model_validator(mode="after")
+    def _valid(self) -> SGBMConfig:
+        if self.block_size % 2 == 0:
+            raise ValueError(f"block_size {self.block_size} must be odd, e.g. 3")
+        area = 3 * self.block_size**2
+        p1, p2 = self.p1 if self.p1 is not None else 8 * area, self.p2 if self.p2 is not None else 32 * area
+        if p1 >= p2:
+            raise ValueError(f"SGBM needs p1 < p2, got p1={p1}, p2={p2}")
+        return self
+
+    def params(self):
+        """As esnet.classical.SGBMParams (imported here: OpenCV loads only when SGBM runs)."""
+        from esnet.classical import SGBMParams
+
+        return SGBMParams(**self.model_dump())
+
+
 class EvaluateConfig(_DataFields):
-    """DisparityMetrics over a dataset split, plus a few visualisations."""
+    """DisparityMetrics over a dataset split, plus a few visualisations. `method: network` (default) scores the
+    stage's network (from its `from:` stage's weights, or untrained without one); `method: sgbm` scores OpenCV's
+    StereoSGBM instead (no `from:`, no model)."""
 
     max_pairs: Annotated[int, Field(gt=0)] | None = None
     visualize: Annotated[int, Field(ge=0, le=100)] = 4
+    method: Literal["network", "sgbm"] = "network"
+    sgbm: SGBMConfig = SGBMConfig()
+
+    @model_validator(mode="after")
+    def _sgbm_only_for_sgbm(self) -> EvaluateConfig:
+        if self.method != "sgbm" and "sgbm" in self.model_fields_set:
+            raise ValueError("`sgbm` parameters apply to `method: sgbm` only (add it, or remove `sgbm:`)")
+        return self
+
+    @property
+    def uses_network(self) -> bool:
+        return self.method == "network"
+
+    def key_fields(self) -> dict:
+        out = super().key_fields()
+        if self.method == "network":  # the keys of network evaluations stay what they were before `method`
+            del out["method"], out["sgbm"]
+        return out
 
 
 class BenchmarkConfig(StageConfig):
