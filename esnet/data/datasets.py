@@ -1,4 +1,4 @@
-"""Stereo datasets (Scene Flow, DrivingStereo, KITTI 2015, Middlebury 2014) as torch Datasets.
+"""Stereo datasets (Scene Flow, DrivingStereo, KITTI 2015, Middlebury 2014, a user's own pairs) as torch Datasets.
 
 ``dataset[i]`` returns a RAW sample dict of numpy arrays, no augmentation:
 
@@ -37,6 +37,7 @@ __all__ = [
     "KITTI2015",
     "KITTI2015_VAL_INDICES",
     "Middlebury2014",
+    "Pairs",
     "SceneFlow",
     "StereoDataset",
     "build_dataset",
@@ -442,6 +443,96 @@ class Middlebury2014(StereoDataset):
         return _pfm_disparity(path)
 
 
+# --------------------------------------------------------------------------------------------- own pairs
+
+
+class Pairs(StereoDataset):
+    """A user's own stereo pairs: ``left/<name>.{png,jpg,jpeg}`` and ``right/<name>.{png,jpg,jpeg}`` matched by
+    file name (stem), optional ``disparity/<name>.pfm`` (float; +inf, NaN and <= 0 invalid) or
+    ``disparity/<name>.png`` (uint16 / 256; 0 invalid). The id is ``<name>``; one split, ``all``.
+
+    Construction checks names only: every left image has exactly one right partner and the other way round,
+    and, when ``disparity/`` exists, every pair has exactly one disparity file and every disparity file a pair.
+    Files are read (sizes, decodability) when a sample is loaded, e.g. by ``orchestrate data check``.
+    """
+
+    name = "pairs"
+    layout = (
+        "expected <root>/left/<name>.png|.jpg|.jpeg and <root>/right/<name>.png|.jpg|.jpeg (matched by <name>), "
+        "optionally <root>/disparity/<name>.pfm or .png (16-bit, disparity x 256) for every pair"
+    )
+    _DISPARITY_SUFFIXES = (".pfm", ".png")
+
+    def __init__(self, root: str | os.PathLike, split: str | None = None) -> None:
+        if split not in (None, "all"):
+            raise ValueError(f"pairs has one split, 'all' (got {split!r}); put held-out pairs in a folder of their own")
+        super().__init__(root, {})
+
+    def _by_stem(self, folder: Path, index: _DirIndex, suffixes: tuple[str, ...]) -> dict[str, Path]:
+        """stem -> file of ``folder`` (hidden entries skipped); DataError on any other entry or a repeated stem."""
+        found: dict[str, Path] = {}
+        for n in sorted(index.names(folder)):
+            if n.startswith("."):
+                continue
+            path = folder / n
+            if not (path.suffix.lower() in suffixes and path.is_file()):
+                kinds = ", ".join(suffixes)
+                raise DataError(
+                    f"{path}: not a {kinds} file; {folder.name}/ may hold only those (move it out of {folder})"
+                )
+            if path.stem in found:
+                raise DataError(
+                    f"{path}: two files named {path.stem!r} in {folder} ({found[path.stem].name}, {n}); keep one"
+                )
+            found[path.stem] = path
+        return found
+
+    def _discover(self, index: _DirIndex) -> list[_Pair]:
+        lefts = self._by_stem(self.root / "left", index, _IMAGE_SUFFIXES)
+        rights = self._by_stem(self.root / "right", index, _IMAGE_SUFFIXES)
+        for stem, left in lefts.items():
+            if stem not in rights:
+                raise DataError(
+                    f"{left}: no right image {self.root / 'right' / stem}.png|.jpg|.jpeg "
+                    "(pairs are matched by file name: add it or remove the left image)"
+                )
+        for stem, right in rights.items():
+            if stem not in lefts:
+                raise DataError(
+                    f"{right}: no left image {self.root / 'left' / stem}.png|.jpg|.jpeg "
+                    "(pairs are matched by file name: add it or remove the right image)"
+                )
+        folder = self.root / "disparity"
+        disparities = self._by_stem(folder, index, self._DISPARITY_SUFFIXES) if folder.is_dir() else None
+        pairs = []
+        for stem, left in lefts.items():
+            pair = _Pair(stem, left, rights[stem])
+            if disparities is not None:
+                if stem not in disparities:
+                    raise DataError(
+                        f"{left}: no disparity {folder / stem}.pfm|.png (with a disparity/ folder every pair needs "
+                        "one: add it, or move disparity/ away to use the pairs without ground truth)"
+                    )
+                pair.sources["disparity"] = disparities[stem]
+            pairs.append(pair)
+        for stem, path in (disparities or {}).items():
+            if stem not in lefts:
+                raise DataError(f"{path}: disparity without a pair (no left/{stem}.png|.jpg|.jpeg): remove it")
+        return pairs
+
+    def _expected_source(self, pair: _Pair, key: str) -> Path:
+        return self.root / "disparity" / (pair.id + ".pfm")
+
+    def _read_disparity(self, path: Path) -> tuple[np.ndarray, np.ndarray]:
+        if path.suffix.lower() == ".png":
+            return read_disparity_png(path, scale=256.0)
+        d = read_pfm(path)
+        if d.ndim != 2:
+            raise DataError(f"{path}: disparity PFM must be single-channel (Pf), got shape {d.shape}")
+        valid = np.isfinite(d) & (d > 0)  # other tools mark unknown pixels with inf, NaN, 0 or negatives
+        return np.where(valid, d, np.float32(0)).astype(np.float32, copy=False), valid
+
+
 # --------------------------------------------------------------------------------------------- factory
 
 _KINDS: dict[str, type[StereoDataset]] = {
@@ -449,6 +540,7 @@ _KINDS: dict[str, type[StereoDataset]] = {
     "drivingstereo": DrivingStereo,
     "kitti2015": KITTI2015,
     "middlebury2014": Middlebury2014,
+    "pairs": Pairs,
 }
 DATASET_KINDS: tuple[str, ...] = tuple(_KINDS)
 
