@@ -6,6 +6,7 @@ Every field of a stage config except its `runtime` block changes the stage's res
 
 from __future__ import annotations
 
+import math
 import re
 from typing import Annotated, Literal
 
@@ -43,6 +44,8 @@ class Runtime(Strict):
     compile: bool = False
     num_workers: Annotated[int, Field(ge=0, le=64)] = 1
     log_every: Annotated[int, Field(ge=1)] = 10
+    # Also validate every N steps (not only at round ends): a learning curve. Validation changes no weights.
+    val_every: Annotated[int, Field(ge=1)] | None = None
     checkpoint_every: Annotated[int, Field(ge=1)] = 100
     progress: bool = True
     threads: Annotated[int, Field(ge=0, le=512)] = 0  # 0 = torch's default
@@ -74,12 +77,19 @@ def _data_ref(value: object) -> DataRef:
 
 
 class LRRule(Strict):
-    """`constant`; `halve_every` N epochs; or `step`: multiply by `factor` once `at_epoch` is reached."""
+    """How the LR moves within a round (it restarts at every round).
 
-    rule: Literal["constant", "halve_every", "step"] = "constant"
+    Epoch rules (the paper's): `constant`; `halve_every` N epochs; `step`: multiply by `factor` once `at_epoch` is
+    reached. Iteration rules (small budgets): `cosine` and `onecycle` warm up linearly over the round's first
+    `warmup` fraction of iterations, then fall to `final` x the LR, along a half cosine or a straight line.
+    """
+
+    rule: Literal["constant", "halve_every", "step", "cosine", "onecycle"] = "constant"
     every: Annotated[int, Field(gt=0)] | None = None
     at_epoch: Annotated[int, Field(gt=0)] | None = None
     factor: Annotated[float, Field(gt=0, le=1)] = 0.1
+    warmup: Annotated[float, Field(ge=0, lt=1)] = 0.05
+    final: Annotated[float, Field(ge=0, le=1)] = 0.02
 
     @model_validator(mode="after")
     def _fields_for_rule(self) -> LRRule:
@@ -89,12 +99,19 @@ class LRRule(Strict):
             raise ValueError("lr rule 'step' needs `at_epoch: E`")
         return self
 
-    def factor_at(self, epoch: int) -> float:
-        """LR multiplier in (0-based) epoch `epoch` of a round."""
+    def factor_at(self, epoch: int, iteration: int = 0, total: int = 1) -> float:
+        """LR multiplier in (0-based) epoch `epoch`, at (0-based) `iteration` of a round of `total` iterations."""
         if self.rule == "halve_every":
             return 0.5 ** (epoch // self.every)
         if self.rule == "step":
             return self.factor if epoch >= self.at_epoch else 1.0
+        if self.rule in ("cosine", "onecycle"):
+            warm = int(self.warmup * total)
+            if iteration < warm:
+                return (iteration + 1) / warm
+            p = min(1.0, (iteration - warm) / max(1, total - warm))
+            fall = 0.5 * (1 + math.cos(math.pi * p)) if self.rule == "cosine" else 1.0 - p
+            return self.final + (1.0 - self.final) * fall
         return 1.0
 
 

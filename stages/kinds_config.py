@@ -30,6 +30,11 @@ class _Optimisation(_DataFields):
     jitter: Annotated[float, Field(ge=0, le=1)] = 0.4
     on_bad_sample: Literal["error", "skip"] = "error"
     amp: Literal["off", "bf16"] = "off"
+    # The authors': Adam (0.9, 0.999) with amsgrad, no weight decay, no clipping.
+    optimizer: Literal["adam", "adamw"] = "adam"
+    amsgrad: bool = True
+    weight_decay: Annotated[float, Field(ge=0, le=1)] = 0.0
+    clip_grad_norm: Annotated[float, Field(gt=0)] | None = None
 
     @field_validator("crop")
     @classmethod

@@ -125,6 +125,12 @@ def run_training(
                 pos.step,
             )
 
+    def log_validation(step: int) -> dict[str, float]:
+        metrics = validate(model, val, device, cfg.val_pairs)
+        elapsed = seconds + (time.perf_counter() - started)
+        ctx.log_metrics({**{f"val/{k}": v for k, v in metrics.items()}, "val/seconds": elapsed}, step)
+        return metrics
+
     started = time.perf_counter()
     bar = tqdm(
         total=sum(_round_length(r, data, cfg.batch_size) for r in rounds),
@@ -139,7 +145,7 @@ def run_training(
             plan = Plan(ctx.seed, r, len(data), cfg.batch_size, _round_length(rnd, data, cfg.batch_size),
                         ctx.rank, ctx.world_size)  # fmt: skip
             # The LR and Adam's moments restart each round, as the authors run every round as a fresh training.
-            optimiser = torch.optim.Adam(net.parameters(), lr=lr, betas=(0.9, 0.999), amsgrad=True)
+            optimiser = _optimiser(net, cfg, lr)
             meter = _Meter()
             if state is not None and pos.round == r and pos.iteration > 0:
                 optimiser.load_state_dict(state["optimizer"])
@@ -151,7 +157,7 @@ def run_training(
                 for batch in loader(data, plan, pos.iteration, rt.num_workers):
                     epoch = plan.epoch_of(pos.iteration)
                     for group in optimiser.param_groups:
-                        group["lr"] = lr * rnd.lr_rule.factor_at(epoch)
+                        group["lr"] = lr * rnd.lr_rule.factor_at(epoch, pos.iteration, plan.total)
                     skipped += len(batch.pop("_skipped"))
                     if "left" not in batch:  # every sample of the batch was bad and skipped
                         terms = {}
@@ -162,6 +168,8 @@ def run_training(
                             loss, terms = loss_fn(out, batch, rnd)
                         optimiser.zero_grad(set_to_none=True)
                         loss.backward()
+                        if cfg.clip_grad_norm is not None:
+                            torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.clip_grad_norm)
                         optimiser.step()
                         terms = {"loss": loss.detach(), **terms}
                     pos.iteration += 1
@@ -175,6 +183,9 @@ def run_training(
                             logged["skipped_samples"] = skipped
                         ctx.log_metrics({f"train/{k}": v for k, v in logged.items()}, pos.step)
                         bar.set_postfix(round=r + 1, epoch=epoch + 1, loss=f"{logged.get('loss', float('nan')):.3f}")
+                    if val is not None and lead and rt.val_every and pos.step % rt.val_every == 0:
+                        if pos.iteration < plan.total:  # the round's end validates below
+                            log_validation(pos.step)
                     # Epoch ends are not save points: on small worlds they cost more than the training they
                     # protect. The round's end is, so validation and the next round start from a saved state.
                     if pos.step % rt.checkpoint_every == 0 or pos.iteration == plan.total:
@@ -183,8 +194,7 @@ def run_training(
                         checkpoint()
                         raise StageStopped(f"stage {ctx.name} stopped at step {pos.step}; its checkpoint is saved")
             if val is not None and lead:
-                final_metrics = validate(model, val, device, cfg.val_pairs)
-                ctx.log_metrics({f"val/{k}": v for k, v in final_metrics.items()}, pos.step)
+                final_metrics = log_validation(pos.step)
             pos.round, pos.iteration = r + 1, 0
 
     seconds += time.perf_counter() - started
@@ -196,6 +206,11 @@ def run_training(
     if skipped:
         metrics["skipped_samples"] = float(skipped)
     return StageResult(checkpoint=path, metrics=metrics, seconds=seconds)
+
+
+def _optimiser(net: nn.Module, cfg, lr: float) -> torch.optim.Optimizer:
+    kind = torch.optim.AdamW if cfg.optimizer == "adamw" else torch.optim.Adam
+    return kind(net.parameters(), lr=lr, betas=(0.9, 0.999), amsgrad=cfg.amsgrad, weight_decay=cfg.weight_decay)
 
 
 def _round_length(rnd: Round, data, batch_size: int) -> int:

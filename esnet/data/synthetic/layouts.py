@@ -15,7 +15,9 @@ import numpy as np
 from esnet.data.io import write_disparity_png, write_image, write_mask_png, write_pfm
 from esnet.data.synthetic.pairs import make_pair
 
-GENERATOR_VERSION = "1"
+# Bump when the same parameters render different pairs: it enters every synthetic world's identity (the
+# orchestrator's stage keys), so stages trained on an older world are not reused. 2: dead-leaves textures.
+GENERATOR_VERSION = "2"
 # Top-level folders each kind writes under root (cleared when regenerating over an earlier synthetic run).
 _TOP_LEVEL = {
     "sceneflow": ("FlyingThings3D", "Monkaa", "Driving"),

@@ -38,12 +38,18 @@ def _radius2(H: int, W: int) -> np.ndarray:
 
 
 def _camera(rng: np.random.Generator, img: np.ndarray, noise: bool = True) -> np.ndarray:
-    """Per-view photometric model: gain/bias per channel, mild vignetting, sensor noise; uint8 (H, W, 3)."""
+    """Per-view photometric model: gain/bias per channel, mild vignetting, defocus, sensor noise; uint8 (H, W, 3).
+
+    Real rigs differ between their two cameras in exposure, white balance and focus; each is drawn per view.
+    """
     H, W = img.shape[:2]
     gain = rng.uniform(0.97, 1.03) * rng.uniform(0.99, 1.01, 3)
     bias = rng.uniform(-2, 2) + rng.uniform(-0.5, 0.5, 3)
     strength = rng.uniform(0.0, 0.03)
     out = cv2.scaleAdd(img * _radius2(H, W), -strength, img)  # img * (1 - strength * r^2)
+    blur = rng.uniform(0.0, 0.6)
+    if blur > 0.3:
+        out = cv2.GaussianBlur(out, (0, 0), blur)
     if noise:
         out += _white(rng, img.shape, rng.uniform(0.5, 1.5))
     out = cv2.transform(out, np.hstack([np.diag(gain), bias[:, None]]).astype(_F32))

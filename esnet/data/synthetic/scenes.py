@@ -46,14 +46,14 @@ def _flying_scene(rng: np.random.Generator, W: int, H: int, monkaa: bool = False
     if min(corners) < 1.0:
         c += 1.0 - min(corners)
     bg_max = max(a * x + b * y + c for x in (0, 1.3 * W) for y in (0, H))
-    bg_style = _pick(rng, {"noise": 0.7, "stripes": 0.15, "checker": 0.15})
+    bg_style = _pick(rng, {"leaves": 0.45, "noise": 0.35, "stripes": 0.1, "checker": 0.1})
     surfaces = [_Surface((a, b, c), _Everywhere(), _style_painter(bg_style, s), role="background")]
 
     n = int(rng.integers(3, 7)) if monkaa else int(rng.integers(6, 13))
     styles = (
-        {"noise": 0.4, "weak": 0.35, "stripes": 0.15, "checker": 0.1}
+        {"leaves": 0.3, "noise": 0.3, "weak": 0.25, "stripes": 0.1, "checker": 0.05}
         if monkaa
-        else {"noise": 0.45, "weak": 0.2, "stripes": 0.2, "checker": 0.15}
+        else {"leaves": 0.4, "noise": 0.3, "weak": 0.1, "stripes": 0.12, "checker": 0.08}
     )
     d_lo, d_hi = bg_max + 3 * s, 150 * s
     objects = []

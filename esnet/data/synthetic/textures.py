@@ -127,6 +127,46 @@ def _periodic(rng, u, v, checker: bool, scale: float):
     return tex + _F32(3.0) * _field(rng, m.shape[0], m.shape[1], 2, 3)
 
 
+def _leaves(rng, u, v, scale: float):
+    """Dead-leaves texture: overlapping discs, ellipses and quads of random colours whose radii follow a
+    density ~ r^-3 (scale invariant: about equal contrast per octave, the 1/f amplitude spectrum of natural
+    images), with sharp anti-aliased edges, plus faint grain inside each leaf.
+
+    Colours are drawn around a palette of a few hues, so a texture reads as one material, not confetti.
+    """
+    h, w = v.shape[0], u.shape[1]
+    r_min = max(1.5, 2.5 * scale)
+    r_max = max(4.0 * r_min, 0.35 * min(max(h, 8), max(w, 8)), 6.0)
+    # Inverse CDF of p(r) ~ r^-3 on [r_min, r_max]; leaves of mean aspect 0.65 over the canvas grown by r_max,
+    # enough to cover it about four times (little of the base colour stays visible).
+    a, b = r_min**-2, r_max**-2
+    mean_area = 0.65 * np.pi * 2 * np.log(r_max / r_min) / (a - b)
+    n = int(np.clip(4.0 * (h + 2 * r_max) * (w + 2 * r_max) / mean_area, 8, 100_000))
+    radius = (a - rng.random(n) * (a - b)) ** -0.5
+    cx, cy = rng.uniform(-r_max, w + r_max, n), rng.uniform(-r_max, h + r_max, n)
+    palette = np.stack([_colour(rng, 10, 245) for _ in range(int(rng.integers(2, 6)))])
+    pick = rng.integers(0, len(palette), n)
+    colour = np.clip(palette[pick] + rng.normal(0, rng.uniform(8, 30), (n, 3)), 0, 255)
+    aspect = rng.uniform(0.3, 1.0, n)
+    angle = rng.uniform(0, 180, n)
+    kind = rng.random(n)
+    canvas = np.empty((h, w, 3), _F32)
+    canvas[:] = palette[0]
+    shift = 4  # cv2 draws with 1/16 px sub-pixel positions
+    S = 1 << shift
+    for i in range(n):  # random depth order: big leaves cover small ones as often as the reverse
+        c = tuple(float(x) for x in colour[i])
+        centre = (int(cx[i] * S), int(cy[i] * S))
+        axes = (max(1, int(radius[i] * S)), max(1, int(radius[i] * aspect[i] * S)))
+        if kind[i] < 0.7:
+            cv2.ellipse(canvas, centre, axes, angle[i], 0, 360, c, -1, cv2.LINE_AA, shift)
+        else:
+            box = cv2.boxPoints(((cx[i], cy[i]), (2 * radius[i], 2 * radius[i] * aspect[i]), angle[i]))
+            cv2.fillConvexPoly(canvas, np.round(box * S).astype(np.int32), c, cv2.LINE_AA, shift)
+    grain = _pyramid(rng, h, w, (rng.uniform(1, 4), rng.uniform(1, 3)), 1)[..., 0]
+    return canvas + _c3(grain)
+
+
 def _shading(rng, tex, u, v):
     """A smooth brightness gradient (lighting baked into the texture: identical in both views)."""
     h, w = tex.shape[:2]
@@ -142,6 +182,8 @@ def _style_painter(style: str, scale: float) -> Painter:
             tex = _noise_texture(rng, u, v, amp=rng.uniform(6, 16))
         elif style == "weak":
             tex = _weak_texture(rng, u, v)
+        elif style == "leaves":
+            tex = _leaves(rng, u, v, scale)
         else:
             tex = _periodic(rng, u, v, checker=style == "checker", scale=scale)
         return _shading(rng, tex, u, v)

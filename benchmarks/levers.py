@@ -1,0 +1,214 @@
+"""What holds learning back? Train the same network under several recipes, one after another in one process, on
+one synthetic Scene Flow world, and score each on the world's test split at fixed points (EPE, D1-all, bad-2).
+
+A lean loop over the library (no orchestrator, no tracking), so a lever is measured by itself:
+
+    python benchmarks/levers.py --pairs 64 --iterations 800 --eval-every 200 \
+        --variant base --variant "lr=2e-3,sched=onecycle" --json /tmp/levers.json
+
+A variant is `name` or `k=v,k=v` over the fields of `Recipe` (its name is the string itself). Iteration counts
+are compared at equal iterations; `seconds` is training time only (the test passes are not counted).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import machine  # noqa: E402
+
+from esnet.allocator import retain_freed_memory  # noqa: E402
+from esnet.data import SceneFlow, TrainTransform  # noqa: E402
+from esnet.data.synthetic import generate  # noqa: E402
+from esnet.losses import supervised_loss  # noqa: E402
+from esnet.models import build_model  # noqa: E402
+from stages.batches import collate  # noqa: E402
+from stages.evaluation import predictions, validate  # noqa: E402
+
+PAPER_R1 = (0.32, 0.16, 0.08, 0.04, 0.02, 0.01, 0.005)
+
+
+@dataclass
+class Recipe:
+    arch: str = "esnet"
+    width: float = 0.25
+    lr: float = 5e-4
+    sched: str = "constant"  # constant | onecycle | cosine
+    warmup: float = 0.05  # fraction of the iterations (onecycle / cosine)
+    opt: str = "adam"  # adam (amsgrad) | adamw
+    wd: float = 0.0
+    batch: int = 4
+    crop_h: int = 128
+    crop_w: int = 256
+    weights: str = "paper"  # paper (round-1 weights) | flat (1, .5, .25, ...) | pr0heavy
+    jitter: float = 0.4
+    amp: str = "off"
+    clip: float = 0.0
+    threads: int = 2
+
+
+WEIGHTS = {
+    "paper": PAPER_R1,
+    "flat": (1.0, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5),
+    "pr0heavy": (1.0, 0.5, 0.25, 0.125, 0.0625, 0.03, 0.015),
+    "r2": (0.6, 0.32, 0.08, 0.04, 0.02, 0.01, 0.005),
+}
+
+
+def parse_variant(text: str) -> Recipe:
+    if text == "base":
+        return Recipe()
+    fields = {f.name: f.type for f in dataclasses.fields(Recipe)}
+    kw = {}
+    for part in text.split(","):
+        k, _, v = part.partition("=")
+        if k not in fields:
+            raise SystemExit(f"unknown recipe field {k!r}; fields: {', '.join(fields)}")
+        typ = {"float": float, "int": int, "str": str}[fields[k] if isinstance(fields[k], str) else fields[k].__name__]
+        kw[k] = typ(v)
+    return Recipe(**kw)
+
+
+def lr_factor(r: Recipe, it: int, total: int) -> float:
+    if r.sched == "constant":
+        return 1.0
+    warm = max(1, int(r.warmup * total))
+    if it < warm:
+        return (it + 1) / warm
+    p = (it - warm) / max(1, total - warm)
+    if r.sched == "cosine":
+        return 0.5 * (1 + math.cos(math.pi * p))
+    if r.sched == "onecycle":  # linear decay to 2 % after the warm-up
+        return max(0.02, 1 - p)
+    raise SystemExit(f"unknown sched {r.sched}")
+
+
+def train(r: Recipe, train_set, test_set, iterations: int, eval_every: int, seed: int, extra=None) -> list[dict]:
+    torch.manual_seed(seed)
+    torch.set_num_threads(r.threads)
+    rng = np.random.default_rng(seed)
+    model = build_model(r.arch, r.width)
+    params = model.parameters()
+    if r.opt == "adam":
+        opt = torch.optim.Adam(params, lr=r.lr, amsgrad=True, weight_decay=r.wd)
+    else:
+        opt = torch.optim.AdamW(params, lr=r.lr, weight_decay=r.wd)
+    tf = TrainTransform((r.crop_h, r.crop_w), r.jitter)
+    weights = WEIGHTS[r.weights]
+    curve, seconds, losses = [], 0.0, []
+    model.train()
+    for it in range(iterations):
+        t0 = time.perf_counter()
+        idx = rng.integers(0, len(train_set), r.batch)
+        batch = collate([tf(train_set[int(i)], rng) for i in idx])
+        for g in opt.param_groups:
+            g["lr"] = r.lr * lr_factor(r, it, iterations)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=r.amp == "bf16"):
+            out = model(batch["left"], batch["right"])
+            loss = supervised_loss(list(out.disparities), batch["disparity"], batch["valid"], weights=weights)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if r.clip:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), r.clip)
+        opt.step()
+        seconds += time.perf_counter() - t0
+        losses.append(float(loss))
+        if (it + 1) % eval_every == 0 or it + 1 == iterations:
+            m = validate(model, test_set, torch.device("cpu"))
+            model.train()
+            point = {"iteration": it + 1, "seconds": round(seconds, 1), "train_loss": float(np.mean(losses[-50:]))}
+            point.update({k: round(m[k], 3) for k in ("epe", "d1_all", "bad2") if k in m})
+            for name, ds in (extra or {}).items():
+                m = validate(model, ds, torch.device("cpu"))
+                point[name] = {k: round(m[k], 3) for k in ("epe", "d1_all", "bad2")}
+            model.train()
+            print(json.dumps(point), flush=True)
+            curve.append(point)
+    return curve, model
+
+
+def picture(model, test_set, path: Path, n: int = 3) -> None:
+    """Left image, truth and prediction of the first n test pairs, one row each (the same colour scale)."""
+    import cv2
+
+    from esnet.visualize import colorize_disparity
+
+    rows = []
+    for r in predictions(model, test_set, torch.device("cpu"), n):
+        gt = r.sample["disparity"]
+        top = float(np.nanmax(np.where(r.sample["valid"], gt, 0)))
+        rows.append(np.hstack([r.sample["left"], colorize_disparity(gt, top), colorize_disparity(r.disparity, top)]))
+    cv2.imwrite(str(path), cv2.cvtColor(np.vstack(rows), cv2.COLOR_RGB2BGR))
+
+
+class InMemory:
+    """Every raw sample read once (the loop then measures the network, not PNG decoding)."""
+
+    def __init__(self, ds) -> None:
+        self.items = [ds[i] for i in range(len(ds))]
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, i: int) -> dict:
+        return self.items[i]
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--pairs", type=int, default=64)
+    p.add_argument("--test-pairs", type=int, default=16)
+    p.add_argument("--size", type=int, nargs=2, default=(384, 192), metavar=("W", "H"))
+    p.add_argument("--world-seed", type=int, default=21)
+    p.add_argument("--world", type=Path, default=Path("/tmp/levers_worlds"))
+    p.add_argument("--iterations", type=int, default=800)
+    p.add_argument("--eval-every", type=int, default=200)
+    p.add_argument("--seed", type=int, action="append")
+    p.add_argument("--variant", action="append", default=None)
+    p.add_argument("--train-root", type=Path, help="train on this Scene Flow layout instead of a generated world")
+    p.add_argument("--test-root", type=Path, action="append", help="score on these too (repeatable)")
+    p.add_argument("--json", type=Path)
+    p.add_argument("--pictures", type=Path, help="a folder for prediction pictures of each variant")
+    args = p.parse_args()
+    retain_freed_memory()
+    root = args.world / f"sf-{args.pairs}-{args.test_pairs}-{args.size[0]}x{args.size[1]}-{args.world_seed}"
+    if args.train_root:
+        root = args.train_root
+    elif not (root / "synthetic.json").exists():
+        info = generate("sceneflow", root, args.pairs, args.world_seed, tuple(args.size), args.test_pairs)
+        print(f"world: {info['seconds']:.1f} s for {args.pairs + args.test_pairs} pairs", flush=True)
+    train_set = InMemory(SceneFlow(root, split="train"))
+    test_set = InMemory(SceneFlow(root, split="test"))
+    extra = {str(t): InMemory(SceneFlow(t, split="test")) for t in args.test_root or []}
+    results = []
+    for text in args.variant or ["base"]:
+        for seed in args.seed or [0]:
+            print(f"== {text} seed {seed}", flush=True)
+            curve, model = train(
+                parse_variant(text), train_set, test_set, args.iterations, args.eval_every, seed, extra
+            )
+            if args.pictures:
+                args.pictures.mkdir(parents=True, exist_ok=True)
+                picture(model, test_set, args.pictures / f"{len(results):02d}-{text.replace(',', '_')}-s{seed}.png")
+            results.append({"variant": text, "seed": seed, "curve": curve})
+    out = {"machine": machine(), "args": {k: str(v) for k, v in vars(args).items()}, "results": results}
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=2))
+    for r in results:
+        last = r["curve"][-1]
+        print(f"{r['variant']:40s} seed {r['seed']}: EPE {last['epe']:.2f}  D1 {last['d1_all']:.1f}  "
+              f"{last['seconds']:.0f} s")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()

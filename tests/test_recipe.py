@@ -1,0 +1,102 @@
+"""The small-budget recipe's pieces: iteration LR rules, the optimiser options, gradient clipping, the learning
+curve (`runtime.val_every`), and exact resume with all of them on."""
+
+import math
+
+import pytest
+import torch
+
+from esnet.models import read_checkpoint
+from stages import get_kind
+from stages.config import LRRule
+from tests.test_stages import TINY, assert_bitwise_equal, context
+
+
+def test_cosine_warms_up_linearly_then_follows_a_half_cosine_to_its_floor():
+    rule = LRRule(rule="cosine", warmup=0.1, final=0.1)
+    total = 100
+    f = [rule.factor_at(0, i, total) for i in range(total)]
+    assert f[:10] == pytest.approx([(i + 1) / 10 for i in range(10)])  # hand-computed warm-up
+    for i in range(10, total):
+        p = (i - 10) / 90
+        assert f[i] == pytest.approx(0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * p)))
+    assert max(f) == pytest.approx(1.0) and f[-1] == pytest.approx(0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * 89 / 90)))
+
+
+def test_onecycle_falls_in_a_straight_line_after_the_warm_up():
+    rule = LRRule(rule="onecycle", warmup=0.2, final=0.0)
+    assert [rule.factor_at(0, i, 10) for i in range(10)] == pytest.approx(
+        [0.5, 1.0, 1.0, 0.875, 0.75, 0.625, 0.5, 0.375, 0.25, 0.125]
+    )
+
+
+def test_epoch_rules_ignore_the_iteration():
+    assert LRRule(rule="halve_every", every=2).factor_at(5, 123, 1000) == 0.25
+    assert LRRule().factor_at(3, 7, 10) == 1.0
+
+
+RECIPE = {
+    "data": "sf:train",
+    "rounds": [
+        {"weights": [0.6, 0.3, 0.1, 0, 0, 0, 0], "iterations": 6, "lr_rule": {"rule": "cosine", "warmup": 0.34}}
+    ],
+    **TINY,
+    "batch_size": 4,
+    "optimizer": "adamw",
+    "weight_decay": 0.01,
+    "amsgrad": False,
+    "clip_grad_norm": 0.5,
+    "lr": 1e-3,
+}
+
+
+def test_recipe_options_reach_the_optimiser_and_the_logged_lr(tmp_path, sf_root):
+    ctx = context(tmp_path, sf_root, config=RECIPE)
+    get_kind("train").run(ctx)
+    lrs = [v for _, k, v in ctx.metrics if k == "train/lr"]
+    rule = LRRule(rule="cosine", warmup=0.34)
+    assert lrs == pytest.approx([1e-3 * rule.factor_at(0, i, 6) for i in range(6)])
+    state = ctx.load_checkpoint()["optimizer"]
+    group = state["param_groups"][0]
+    assert group["weight_decay"] == 0.01 and group["amsgrad"] is False
+    assert "max_exp_avg_sq" not in next(iter(state["state"].values()))
+
+
+def _grad_norms_at_step(monkeypatch) -> list[float]:
+    seen = []
+    step = torch.optim.AdamW.step
+
+    def recording(self, *args, **kwargs):
+        grads = [p.grad for g in self.param_groups for p in g["params"] if p.grad is not None]
+        seen.append(float(torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(x) for x in grads]))))
+        return step(self, *args, **kwargs)
+
+    monkeypatch.setattr(torch.optim.AdamW, "step", recording)
+    return seen
+
+
+def test_clipping_bounds_the_gradient_norm_the_optimiser_sees(tmp_path, sf_root, monkeypatch):
+    free = _grad_norms_at_step(monkeypatch)
+    get_kind("train").run(context(tmp_path, sf_root, config={**RECIPE, "clip_grad_norm": None}, name="free"))
+    bound = min(free) / 2
+    monkeypatch.undo()
+    clipped = _grad_norms_at_step(monkeypatch)
+    get_kind("train").run(context(tmp_path, sf_root, config={**RECIPE, "clip_grad_norm": bound}, name="clipped"))
+    assert len(clipped) == len(free) == 6
+    assert max(clipped) <= bound * (1 + 1e-5) and min(free) > bound
+
+
+def test_val_every_logs_a_learning_curve_and_changes_no_weight(tmp_path, sf_root):
+    curve = context(tmp_path, sf_root, config={**RECIPE, "runtime": {**TINY["runtime"], "val_every": 2}}, name="c")
+    plain = context(tmp_path, sf_root, config=RECIPE, name="p")
+    get_kind("train").run(curve)
+    get_kind("train").run(plain)
+    steps = [s for s, k, _ in curve.metrics if k == "val/epe"]
+    assert steps == [2, 4, 6]
+    secs = [v for _, k, v in curve.metrics if k == "val/seconds"]
+    assert secs == sorted(secs) and secs[0] > 0
+    assert [s for s, k, _ in plain.metrics if k == "val/epe"] == [6]
+    assert_bitwise_equal(
+        read_checkpoint(tmp_path / "c" / "final.pt")["state_dict"],
+        read_checkpoint(tmp_path / "p" / "final.pt")["state_dict"],
+    )
