@@ -15,6 +15,7 @@ from pathlib import Path
 import click
 
 from orchestrator import __version__
+from orchestrator.spec import DATASET_KINDS
 
 EXIT_FAILED, EXIT_BAD_INPUT, EXIT_BUSY, EXIT_STOPPED = 1, 2, 3, 130
 
@@ -165,7 +166,7 @@ def plan_cmd(pipelines, workspace, overrides, seeds):
     earlier: dict[str, str] = {}  # key -> "pipeline:stage" that this same run computes first
     counts: dict[str, int] = {}
     for spec in _load(pipelines, overrides, seeds):
-        model = f"{spec.model.arch} x{spec.model.width}"
+        model = f"{spec.model.arch} x{spec.model.width}" if spec.model_label != "sgbm" else "sgbm"
         click.echo(f"{spec.name}  seed {spec.seed}  schedule {spec.schedule}  model {model}")
         rows = [["stage", "kind", "from", "data", "key", "action"]]
         for p in plan(spec, ws if ws.exists else None, Datasets(None), strict_data=False):
@@ -240,20 +241,28 @@ def compare(pipelines, workspace, metrics, fmt, baseline):
 
 
 @main.command()
-@click.option("--checkpoint", required=True, type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--checkpoint", type=click.Path(dir_okay=False, path_type=Path),
+              help="The network to score (method network; not with --method sgbm).")  # fmt: skip
+@click.option("--method", type=click.Choice(["network", "sgbm"]), default="network", show_default=True,
+              help="sgbm: OpenCV's StereoSGBM (MODE_HH, holes filled), the classical baseline.")  # fmt: skip
 @click.option("--data", "data", required=True, metavar="KIND=ROOT[:SPLIT]",
-              help="kind: sceneflow, drivingstereo, kitti2015 or middlebury2014.")  # fmt: skip
+              help=f"kind: {', '.join(DATASET_KINDS)}.")  # fmt: skip
 @click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path), help="Write metrics and pairs.")
 @click.option("--save-predictions", type=click.Path(file_okay=False, path_type=Path), help="One PFM per pair.")
 @click.option("--visualize", type=click.Path(file_okay=False, path_type=Path),
               help="One PNG per pair: prediction, truth, error; esnet_m's learned vs true occlusion.")  # fmt: skip
 @click.option("--max-pairs", type=click.IntRange(1), default=None)
 @handles_errors
-def evaluate(checkpoint, data, json_out, save_predictions, visualize, max_pairs):
-    """Score a checkpoint on a dataset with the KITTI devkit metrics (pooled over pairs)."""
+def evaluate(checkpoint, method, data, json_out, save_predictions, visualize, max_pairs):
+    """Score a checkpoint (or, with --method sgbm, OpenCV's StereoSGBM) on a dataset with the KITTI devkit metrics
+    (pooled over pairs)."""
     from .evaluate import evaluate_checkpoint
 
-    report = evaluate_checkpoint(checkpoint, data, save_predictions, max_pairs, visualize)
+    if method == "network" and checkpoint is None:
+        _fail(EXIT_BAD_INPUT, "--checkpoint PATH is needed to score a network (or give --method sgbm)")
+    if method == "sgbm" and checkpoint is not None:
+        _fail(EXIT_BAD_INPUT, "--method sgbm runs OpenCV's StereoSGBM, which takes no --checkpoint (remove it)")
+    report = evaluate_checkpoint(checkpoint, data, save_predictions, max_pairs, visualize, method)
     for k, v in report["metrics"].items():
         click.echo(f"{k:>24}  {v:.4f}")
     if json_out:
@@ -340,7 +349,7 @@ def synth(kind, out, pairs, seed, size):
 
 
 @data.command()
-@click.argument("kind", type=click.Choice(["sceneflow", "drivingstereo", "kitti2015", "middlebury2014"]))
+@click.argument("kind", type=click.Choice(DATASET_KINDS))
 @click.argument("root", type=click.Path(path_type=Path))
 @click.option("--split", default=None, help="Split to check (default: the kind's first).")
 @handles_errors

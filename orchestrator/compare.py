@@ -35,7 +35,7 @@ def rows_for(pipelines, workspace) -> tuple[list[dict], list[str]]:
             if k not in metric_names and k.rpartition("/")[2] in HEADLINE:
                 metric_names.append(k)
         rows.append({
-            "schedule": spec.schedule, "pipeline": spec.name, "model": spec.model.arch,
+            "schedule": spec.schedule, "pipeline": spec.name, "model": spec.model_label,
             "seeds": sorted(r["seed"] for r in records), "values": values, "by_seed": by_seed,
         })  # fmt: skip
     return rows, sorted(metric_names, key=_headline_order)

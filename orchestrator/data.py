@@ -57,6 +57,35 @@ class Datasets:
         return self._cache[key]
 
 
+def require_ground_truth(spec, datasets: Datasets) -> None:
+    """Before anything runs: a stage that scores against ground truth (`data` of train, finetune and evaluate;
+    any `val`) on a real dataset that has none (e.g. a `pairs` folder without disparity/) is a SpecError at that
+    stage. Splits known to lack it (kitti2015 test) are refused by the spec already; synthetic worlds have it."""
+    from stages.kinds_config import NEEDS_GROUND_TRUTH
+
+    from .spec import SpecError
+
+    for st in spec.stages.values():
+        for field_name in ("data", "val"):
+            ref = getattr(st.config, field_name, None)
+            if ref is None or not (field_name == "val" or st.kind in NEEDS_GROUND_TRUTH):
+                continue
+            ds = spec.datasets[ref.dataset]
+            if ds.synthetic is not None:
+                continue
+            dataset = datasets.build(ds, ref.split)
+            if not dataset.has_ground_truth:
+                article = "an" if st.kind[0] in "aeiou" else "a"
+                why = f"{article} {st.kind} stage needs it"
+                if field_name == "val":
+                    why = "validation reports errors against it"
+                raise SpecError(
+                    st.at,
+                    f"stage '{st.name}' field '{field_name}': {ds.kind} dataset '{ds.name}' at {ds.root} has no "
+                    f"ground truth (no disparity files), and {why} (add them: {dataset.layout})",
+                )
+
+
 def scan(dataset, workers: int | None = None) -> tuple[list[str], list[dict]]:
     """Load every sample of `dataset` (threads: the decoders release the GIL). Returns the one-line DataError of
     each bad sample, in index order, and per good sample its disparity range and valid-pixel density."""

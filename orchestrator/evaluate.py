@@ -11,16 +11,16 @@ from esnet.allocator import retain_freed_memory
 from esnet.data import DataError, build_dataset, normalize, read_image, write_disparity_png, write_pfm
 from esnet.metrics import DisparityMetrics
 from esnet.models import load_model, predict
-from stages.evaluation import predictions, score, visualize_pair
+from stages.evaluation import predictions, score, sgbm_predictions, visualize_pair
 
-KINDS = ("sceneflow", "drivingstereo", "kitti2015", "middlebury2014")
+from .spec import DATASET_KINDS
 
 
 def parse_data(text: str) -> tuple[str, Path, str | None]:
     """`KIND=ROOT[:SPLIT]` -> (kind, root, split); DataError on a malformed value."""
     kind, sep, rest = text.partition("=")
-    if not sep or kind not in KINDS or not rest:
-        raise DataError(f"--data {text!r}: expected KIND=ROOT[:SPLIT] with KIND one of {', '.join(KINDS)}")
+    if not sep or kind not in DATASET_KINDS or not rest:
+        raise DataError(f"--data {text!r}: expected KIND=ROOT[:SPLIT] with KIND one of {', '.join(DATASET_KINDS)}")
     root, split = rest, None
     head, colon, tail = rest.rpartition(":")
     if colon and tail and "/" not in tail:
@@ -29,15 +29,24 @@ def parse_data(text: str) -> tuple[str, Path, str | None]:
 
 
 def evaluate_checkpoint(
-    checkpoint: Path, data: str, save_predictions: Path | None, max_pairs: int | None, visualize: Path | None = None
+    checkpoint: Path | None,
+    data: str,
+    save_predictions: Path | None,
+    max_pairs: int | None,
+    visualize: Path | None = None,
+    method: str = "network",
 ) -> dict:
+    """Devkit metrics of `checkpoint` on `data`, or (method `sgbm`, no checkpoint) of OpenCV's StereoSGBM with
+    esnet.classical's reference parameters."""
     kind, root, split = parse_data(data)
     dataset = build_dataset(kind, root, split)
-    retain_freed_memory()
-    model = load_model(checkpoint)
-    device = torch.device("cpu")
+    if method == "sgbm":
+        produced = sgbm_predictions(dataset, None, max_pairs)
+    else:
+        retain_freed_memory()
+        produced = predictions(load_model(checkpoint), dataset, torch.device("cpu"), max_pairs)
     pairs, results = [], []
-    for i, r in enumerate(predictions(model, dataset, device, max_pairs)):
+    for i, r in enumerate(produced):
         results.append(r)
         if visualize is not None:
             visualize_pair(r, visualize, i)
@@ -50,7 +59,8 @@ def evaluate_checkpoint(
         if save_predictions is not None:
             write_pfm(save_predictions / f"{r.sample['id']}.pfm", r.disparity.astype(np.float32))
     metrics = score(results)
-    return {"checkpoint": str(checkpoint), "data": data, "metrics": metrics, "pairs": pairs}
+    shown = None if checkpoint is None else str(checkpoint)
+    return {"checkpoint": shown, "method": method, "data": data, "metrics": metrics, "pairs": pairs}
 
 
 def predict_pair(checkpoint: Path, left: Path, right: Path, out: Path) -> np.ndarray:
@@ -73,7 +83,10 @@ def check_dataset(kind: str, root: Path, split: str | None) -> tuple[str, list[s
     dataset = build_dataset(kind, root, split)
     bad, good = scan(dataset)
     lines = [f"{kind} at {root} (split {split or 'default'}): {len(dataset)} pairs, {len(bad)} bad"]
-    if good:
+    good = [g for g in good if g]  # {}: a pair without ground truth, or with no valid pixel
+    if not dataset.has_ground_truth:
+        lines.append("no ground truth (no disparity files): fit for pretrain and predictions, not for scores")
+    elif good:
         lo, hi = min(g["lo"] for g in good), max(g["hi"] for g in good)
         density = np.mean([g["density"] for g in good])
         lines.append(f"disparity {lo:.2f}..{hi:.2f} px, valid pixels {100 * density:.1f}% on average")

@@ -12,14 +12,12 @@ import hashlib
 import json
 from collections.abc import Callable, Mapping
 
+from esnet.data.synthetic.layouts import GENERATOR_VERSION as SYNTHETIC_GENERATOR_VERSION
 from stages.kinds_config import TRAINS
 
 from .spec import DatasetSpec, PipelineSpec, SpecError, StageSpec, did_you_mean
 
 KEY_HEX = 16
-# Bump when esnet.data.synthetic changes what it generates for the same parameters: it enters every synthetic
-# identity, so stages trained on an older world are not reused.
-SYNTHETIC_GENERATOR_VERSION = "1"
 
 DatasetIdentity = Callable[[DatasetSpec, "str | None"], "str | None"]
 
@@ -151,7 +149,7 @@ def stage_keys(spec: PipelineSpec, dataset_identity: DatasetIdentity, version: s
             {
                 "kind": stage.kind,
                 "config": config,
-                "model": model,
+                "model": model if stage.uses_network else None,  # SGBM's result does not depend on the network
                 "seed": spec.seed,
                 "upstream": upstream,
                 "version": version,

@@ -25,7 +25,7 @@ from stages import StageStopped, faults, get_kind
 
 from . import __version__
 from .context import StopFlag, warn
-from .data import Datasets
+from .data import Datasets, require_ground_truth
 from .graph import stage_keys, topological_order
 from .spec import PipelineSpec
 from .store import LockHeld, StageDir, Workspace, read_json, sha256_file
@@ -65,9 +65,12 @@ def _flatten(prefix: str, value, out: dict[str, str]) -> dict[str, str]:
 
 
 def plan(spec: PipelineSpec, workspace: Workspace | None, datasets: Datasets, strict_data: bool) -> list[StagePlan]:
-    """What running `spec` would do now. strict_data=False (for `plan`) tolerates absent real data."""
+    """What running `spec` would do now. strict_data=False (for `plan`) tolerates absent real data; True also
+    refuses a stage needing ground truth on real data without any (SpecError)."""
     identity = datasets.identity if strict_data else datasets.identity_or_none
     keys = stage_keys(spec, identity, __version__)
+    if strict_data:
+        require_ground_truth(spec, datasets)
     previous = workspace.pipeline_record(spec.name, spec.seed) if workspace and workspace.exists else None
     mine = (previous or {}).get("stages", {})
     out = []
@@ -163,7 +166,7 @@ class Runner:
                 tags={
                     "pipeline": spec.name,
                     "schedule": spec.schedule,
-                    "model": spec.model.arch,
+                    "model": spec.model_label,
                     "seed": str(spec.seed),
                     "pipeline_file": str(spec.path),
                     WORKSPACE_TAG: ws.identity(),

@@ -35,17 +35,20 @@ MAX_DEPTH = 64
 MAX_EXTENDS = 16
 MAX_SEED = 2**32 - 1  # numpy's seed range
 
-DATASET_KINDS = ("sceneflow", "drivingstereo", "kitti2015", "middlebury2014")
-SYNTHETIC_KINDS = ("sceneflow", "drivingstereo", "kitti2015")
-# kind -> splits; the first is what a ref without a split (`name`) reads, as esnet.data.datasets does.
+# kind -> splits; the first is what a ref without a split (`name`) reads, as esnet.data.datasets does. The one
+# list of dataset kinds above esnet (which imports torch): the schema, the CLI and `orchestrate evaluate` read it.
 SPLITS: dict[str, tuple[str, ...]] = {
     "sceneflow": ("train", "test"),
     "drivingstereo": ("train", "test"),
     "kitti2015": ("train", "val", "all", "test"),
     "middlebury2014": ("all",),
+    "pairs": ("all",),  # a user's own left/ right/ [disparity/] folder
 }
+DATASET_KINDS = tuple(SPLITS)
+SYNTHETIC_KINDS = ("sceneflow", "drivingstereo", "kitti2015")
+# Splits known to lack ground truth; a `pairs` folder has it only with a disparity/ folder (checked on the data).
 NO_GROUND_TRUTH = {("kitti2015", "test")}
-SCHEDULE_TAGS = {"sceneflow": "SF", "drivingstereo": "DS", "kitti2015": "K", "middlebury2014": "MB"}
+SCHEDULE_TAGS = {"sceneflow": "SF", "drivingstereo": "DS", "kitti2015": "K", "middlebury2014": "MB", "pairs": "P"}
 TOP_KEYS = ("name", "experiment", "seed", "schedule", "model", "runtime", "datasets", "stages", "extends")
 STAGE_KEYS = ("kind", "from")
 # Top-level keys starting with `x-` are ignored (as in compose files), so `x-defaults: &d {...}` can hold anchors.
@@ -489,7 +492,7 @@ class SyntheticSpec(Strict):
 
 
 class _DatasetModel(Strict):
-    kind: Literal["sceneflow", "drivingstereo", "kitti2015", "middlebury2014"]
+    kind: Literal[DATASET_KINDS]
     root: str | None = None
     synthetic: SyntheticSpec | None = None
     pass_: Literal["finalpass", "cleanpass"] | None = Field(None, alias="pass")
@@ -752,6 +755,11 @@ class StageSpec:
     def trains(self) -> bool:
         return self.kind in TRAINS
 
+    @property
+    def uses_network(self) -> bool:
+        """False for a stage that runs no network (an `evaluate` stage with `method: sgbm`)."""
+        return getattr(self.config, "uses_network", True)
+
     def data_refs(self) -> list[DataRef]:
         return [r for r in (getattr(self.config, "data", None), getattr(self.config, "val", None)) if r is not None]
 
@@ -772,6 +780,12 @@ class PipelineSpec:
     stages: dict[str, StageSpec]
     resolved: dict[str, Any] = field(repr=False)
     seed_at: Location = field(repr=False, compare=False, default=Location("<pipeline>", 1, 1))
+
+    @property
+    def model_label(self) -> str:
+        """The `model` shown by compare and tagged on the parent run: the network's arch, or `sgbm` for a pipeline
+        whose stages run no network."""
+        return self.model.arch if any(s.uses_network for s in self.stages.values()) else "sgbm"
 
     def with_seed(self, seed: int) -> PipelineSpec:
         """A copy with another seed (the CLI's repeated `--seed`)."""
@@ -931,6 +945,12 @@ def _stage(
         if ref is not None:
             _check_ref(name, kind, field_name, ref, fields[field_name].at, datasets)
     from_at = fields["from"].at if upstream is not None else None
+    if from_at is not None and not getattr(config, "uses_network", True):
+        raise SpecError(
+            from_at,
+            f"stage '{name}': `method: sgbm` evaluates OpenCV's StereoSGBM, which starts from no weights "
+            "(remove `from:`, or use `method: network`)",
+        )
     return StageSpec(name, kind, upstream, config, node.place.line, node.place, from_at)
 
 
@@ -962,10 +982,11 @@ def _check_ref(
 
 def schedule_label(stages: Mapping[str, StageSpec], datasets: Mapping[str, DatasetSpec], order: list[str]) -> str:
     """`SF*+SF+DS+K`: the dataset tags of the chain of trained stages ending at the last training stage
-    (`*` marks unsupervised pre-training); `untrained` when no stage trains."""
+    (`*` marks unsupervised pre-training); `untrained` when no stage trains; `SGBM` when no stage runs a network
+    (only the classical baseline)."""
     trained = [n for n in order if stages[n].trains]
     if not trained:
-        return "untrained"
+        return "untrained" if any(s.uses_network for s in stages.values()) else "SGBM"
     chain = []
     name: str | None = trained[-1]
     while name is not None:
