@@ -30,7 +30,7 @@ from common import machine  # noqa: E402
 from esnet.allocator import retain_freed_memory  # noqa: E402
 from esnet.data import SceneFlow, TrainTransform  # noqa: E402
 from esnet.data.synthetic import generate  # noqa: E402
-from esnet.losses import supervised_loss  # noqa: E402
+from esnet.losses import mask_loss, supervised_loss  # noqa: E402
 from esnet.models import build_model  # noqa: E402
 from stages.batches import collate  # noqa: E402
 from stages.evaluation import predictions, validate  # noqa: E402
@@ -54,6 +54,7 @@ class Recipe:
     jitter: float = 0.4
     amp: str = "off"
     clip: float = 0.0
+    mask: float = 0.0  # ESNet-M: weight of the visibility-mask BCE (0 = the paper's implicit mask)
     threads: int = 2
 
 
@@ -116,18 +117,20 @@ def train(r: Recipe, train_set, test_set, iterations: int, eval_every: int, seed
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=r.amp == "bf16"):
             out = model(batch["left"], batch["right"])
             loss = supervised_loss(list(out.disparities), batch["disparity"], batch["valid"], weights=weights)
+            if r.mask and out.mask_logits is not None:
+                loss = loss + r.mask * mask_loss(out.mask_logits, batch["occlusion"])
         opt.zero_grad(set_to_none=True)
         loss.backward()
         if r.clip:
             torch.nn.utils.clip_grad_norm_(model.parameters(), r.clip)
         opt.step()
         seconds += time.perf_counter() - t0
-        losses.append(float(loss))
+        losses.append(float(loss.detach()))
         if (it + 1) % eval_every == 0 or it + 1 == iterations:
             m = validate(model, test_set, torch.device("cpu"))
             model.train()
             point = {"iteration": it + 1, "seconds": round(seconds, 1), "train_loss": float(np.mean(losses[-50:]))}
-            point.update({k: round(m[k], 3) for k in ("epe", "d1_all", "bad2") if k in m})
+            point.update({k: round(m[k], 3) for k in ("epe", "d1_all", "bad2", "mask_auc") if k in m})
             for name, ds in (extra or {}).items():
                 m = validate(model, ds, torch.device("cpu"))
                 point[name] = {k: round(m[k], 3) for k in ("epe", "d1_all", "bad2")}

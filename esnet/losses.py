@@ -21,7 +21,9 @@ __all__ = [
     "UnsupervisedLossConfig",
     "downsample_ground_truth",
     "edge_aware_smoothness",
+    "mask_loss",
     "multiscale_smooth_l1",
+    "occlusion_from_disparity",
     "photometric_loss",
     "supervised_loss",
     "unsupervised_loss",
@@ -135,6 +137,46 @@ def multiscale_smooth_l1(
 
 # The one supervised loss: an alias, so call sites can say what they mean.
 supervised_loss = multiscale_smooth_l1
+
+
+def occlusion_from_disparity(disp: Tensor, tol: float = 0.5) -> Tensor:
+    """Left pixels not visible in the right view, from a dense left disparity (B,1,H,W) in px -> bool (B,1,H,W).
+
+    Pixel x lands at x - d(x) in the right view. Every pixel splats its disparity into the two right-view columns
+    around where it lands (a z-buffer by forward warping, max per column); a pixel is hidden when it leaves the
+    image (x - d < 0) or when the column it lands in holds a disparity more than ``tol`` px above its own (a
+    nearer surface covers it). ``tol`` absorbs the disparity change between neighbours of one slanted surface.
+    """
+    disp = _as_b1hw(disp, "disp")
+    B, _, H, W = disp.shape
+    xr = torch.arange(W, device=disp.device, dtype=disp.dtype) - disp
+    # Columns -1..W as bins 0..W+1; pixels landing outside the image are clamped there and never queried.
+    lo = (torch.floor(xr).clamp(-1, W) + 1).long()
+    zbuf = torch.full((B, 1, H, W + 2), float("-inf"), device=disp.device, dtype=disp.dtype)
+    zbuf.scatter_reduce_(-1, lo, disp, "amax")
+    zbuf.scatter_reduce_(-1, (lo + 1).clamp_max(W + 1), disp, "amax")
+    seen = torch.gather(zbuf, -1, (torch.round(xr).clamp(-1, W) + 1).long())
+    return (xr < 0) | (seen > disp + tol)
+
+
+def mask_loss(mask_logits: Sequence[Tensor], occluded: Tensor, valid: Tensor | None = None) -> Tensor:
+    """Binary cross-entropy of ESNet-M's visibility masks (logits at scales 0, 1, 2: (B,1,H/2^s,W/2^s)) against
+    the true visibility, average-pooled to each scale (a soft target), mean over scales.
+
+    Ours, not the paper's (which gives the mask no loss of its own): an option of the training stages, for small
+    budgets where the mask would otherwise not learn occlusion. ``occluded``: bool (B,1,H,W); ``valid``: pixels
+    whose occlusion is known (default all).
+    """
+    visible = (~_as_b1hw(occluded, "occluded").bool()).to(mask_logits[0].dtype)
+    known = torch.ones_like(visible) if valid is None else _as_b1hw(valid, "valid").to(visible.dtype)
+    terms = []
+    for logits in mask_logits:
+        size = logits.shape[-2:]
+        w = F.adaptive_avg_pool2d(known, size)
+        target = F.adaptive_avg_pool2d(visible * known, size) / w.clamp_min(1e-6)
+        bce = F.binary_cross_entropy_with_logits(logits.float(), target.float(), reduction="none")
+        terms.append((bce * (w > 0.5)).sum() / (w > 0.5).sum().clamp_min(1))
+    return torch.stack(terms).mean()
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,7 @@ from pathlib import Path
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from esnet.losses import UnsupervisedLossConfig, supervised_loss, unsupervised_loss
+from esnet.losses import UnsupervisedLossConfig, mask_loss, occlusion_from_disparity, supervised_loss, unsupervised_loss
 from esnet.models import build_model, load_model
 
 from .base import StageContext, StageResult, StageStopped, register
@@ -42,9 +42,26 @@ class Train:
             res = supervised_loss(
                 preds, batch["disparity"], batch["valid"], weights=rnd.weights, max_disp=max_disp, return_terms=True
             )
-            return res.total, res.terms
+            if cfg.mask_loss == 0 or out.mask_logits is None:
+                return res.total, res.terms
+            occluded, known = _occlusion(batch)
+            if occluded is None:
+                return res.total, res.terms
+            m = mask_loss(out.mask_logits, occluded, known)
+            return res.total + cfg.mask_loss * m, {**res.terms, "mask_bce": m.detach()}
 
         return run_training(ctx, cfg.resolved_rounds(), cfg.resolved_lr(), loss_fn, needs_ground_truth=True)
+
+
+def _occlusion(batch: dict) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """The batch's true occlusion and where it is known: the data's own maps, else derived from dense ground
+    truth; (None, None) for sparse ground truth without maps (LiDAR gaps would read as occlusions)."""
+    if "occlusion" in batch:
+        return batch["occlusion"], None
+    valid = batch["valid"]
+    if valid.float().mean() < 0.99:
+        return None, None
+    return occlusion_from_disparity(torch.where(valid, batch["disparity"], 0)), valid
 
 
 @register

@@ -51,6 +51,9 @@ class TrainConfig(_Optimisation):
     rounds: list[Round] | None = None
     iterations_per_round: Annotated[int, Field(gt=0)] | None = None
     lr: Annotated[float, Field(gt=0, le=1)] | None = None
+    # ESNet-M only, ours (the paper gives the mask no loss): weight of a BCE between its visibility masks and the
+    # true visibility (the data's occlusion maps, else derived from dense ground truth).
+    mask_loss: Annotated[float, Field(ge=0)] = 0.0
 
     @model_validator(mode="after")
     def _schedule(self) -> TrainConfig:

@@ -6,6 +6,8 @@ import math
 import pytest
 import torch
 
+from esnet.data.synthetic import make_pair
+from esnet.losses import mask_loss, occlusion_from_disparity
 from esnet.models import read_checkpoint
 from stages import get_kind
 from stages.config import LRRule
@@ -100,3 +102,41 @@ def test_val_every_logs_a_learning_curve_and_changes_no_weight(tmp_path, sf_root
         read_checkpoint(tmp_path / "c" / "final.pt")["state_dict"],
         read_checkpoint(tmp_path / "p" / "final.pt")["state_dict"],
     )
+
+
+def test_occlusion_from_disparity_by_hand():
+    d = torch.ones(1, 1, 1, 24)
+    d[..., 10:16] = 5.0  # a 6-px object at 5 px in front of a background at 1 px
+    occ = occlusion_from_disparity(d)[0, 0, 0].tolist()
+    # x = 0 leaves the image; background x lands at x - 1, the object covers right columns 5..10 (+1 px of splat
+    # footprint), so background pixels x = 6..11 are hidden: x = 6..9 on screen (10, 11 are the object itself).
+    assert [i for i, o in enumerate(occ) if o] == [0, 6, 7, 8, 9]
+
+
+def test_occlusion_from_disparity_agrees_with_the_renderers_analytic_occlusion():
+    agree, iou = [], []
+    for i in range(6):
+        p = make_pair("sceneflow", seed=4, index=i, size=(256, 128))
+        occ = occlusion_from_disparity(torch.from_numpy(p["disparity"])[None, None])[0, 0].numpy()
+        truth = p["occlusion"]
+        agree.append((occ == truth).mean())
+        iou.append((occ & truth).sum() / max(1, (occ | truth).sum()))
+    assert min(agree) > 0.96 and sum(iou) / len(iou) > 0.85
+
+
+def test_mask_loss_rewards_the_true_visibility():
+    occluded = torch.zeros(2, 1, 32, 64, dtype=torch.bool)
+    occluded[..., 10:20] = True
+    visible = (~occluded).float()
+    logits = [torch.nn.functional.adaptive_avg_pool2d(visible, (32 // 2**s, 64 // 2**s)) * 20 - 10 for s in range(3)]
+    good = mask_loss(logits, occluded)
+    bad = mask_loss([-x for x in logits], occluded)
+    flat = mask_loss([torch.zeros_like(x) for x in logits], occluded)
+    assert good < 0.05 < flat < bad
+    assert flat == pytest.approx(math.log(2), rel=1e-5)
+
+
+def test_esnet_m_trains_its_mask_when_asked(tmp_path, sf_root):
+    ctx = context(tmp_path, sf_root, config={**RECIPE, "mask_loss": 0.5}, arch="esnet_m")
+    get_kind("train").run(ctx)
+    assert [k for _, k, _ in ctx.metrics if k == "train/mask_bce"]
