@@ -31,7 +31,7 @@ from esnet.allocator import retain_freed_memory  # noqa: E402
 from esnet.data import SceneFlow, TrainTransform  # noqa: E402
 from esnet.data.synthetic import generate  # noqa: E402
 from esnet.losses import mask_loss, supervised_loss  # noqa: E402
-from esnet.models import build_model  # noqa: E402
+from esnet.models import build_model, save_model  # noqa: E402
 from stages.batches import collate  # noqa: E402
 from stages.evaluation import predictions, validate  # noqa: E402
 
@@ -181,6 +181,7 @@ def main() -> None:
     p.add_argument("--train-root", type=Path, help="train on this Scene Flow layout instead of a generated world")
     p.add_argument("--test-root", type=Path, action="append", help="score on these too (repeatable)")
     p.add_argument("--json", type=Path)
+    p.add_argument("--save", type=Path, help="a folder for each variant's final weights (load_model files)")
     p.add_argument("--pictures", type=Path, help="a folder for prediction pictures of each variant")
     args = p.parse_args()
     retain_freed_memory()
@@ -200,6 +201,9 @@ def main() -> None:
             curve, model = train(
                 parse_variant(text), train_set, test_set, args.iterations, args.eval_every, seed, extra
             )
+            if args.save:
+                args.save.mkdir(parents=True, exist_ok=True)
+                save_model(model, args.save / f"{len(results):02d}-s{seed}.pt", stage=text, seed=seed)
             if args.pictures:
                 args.pictures.mkdir(parents=True, exist_ok=True)
                 picture(model, test_set, args.pictures / f"{len(results):02d}-{text.replace(',', '_')}-s{seed}.png")

@@ -7,7 +7,7 @@ from typing import Annotated, Literal
 from pydantic import Field, field_validator, model_validator
 
 from .config import Crop, DataRef, LRRule, Round, StageConfig, Strict, _data_ref
-from .schedule import PRESETS, preset_lr, preset_rounds
+from .schedule import PRESET_FIELDS, PRESETS, preset_lr, preset_rounds
 
 Ref = Annotated[DataRef, Field(description="`name` or `name:split` of a pipeline dataset")]
 
@@ -47,13 +47,20 @@ class _Optimisation(_DataFields):
 class TrainConfig(_Optimisation):
     """Supervised multi-round training: `preset` (optionally bounded by `iterations_per_round`) or `rounds`."""
 
-    preset: Literal["sceneflow", "drivingstereo", "kitti"] | None = None
+    preset: Literal["sceneflow", "drivingstereo", "kitti", "quick"] | None = None
     rounds: list[Round] | None = None
     iterations_per_round: Annotated[int, Field(gt=0)] | None = None
     lr: Annotated[float, Field(gt=0, le=1)] | None = None
     # ESNet-M only, ours (the paper gives the mask no loss): weight of a BCE between its visibility masks and the
     # true visibility (the data's occlusion maps, else derived from dense ground truth).
     mask_loss: Annotated[float, Field(ge=0)] = 0.0
+
+    @model_validator(mode="before")
+    @classmethod
+    def _preset_fields(cls, data):
+        if isinstance(data, dict) and data.get("preset") in PRESET_FIELDS:
+            data = {**PRESET_FIELDS[data["preset"]], **data}
+        return data
 
     @model_validator(mode="after")
     def _schedule(self) -> TrainConfig:

@@ -1,4 +1,5 @@
-"""Round presets of the paper's multi-round training (DESIGN section 5) and their resolution into rounds."""
+"""Round presets: the paper's multi-round training (DESIGN section 5) and `quick`, the product's recipe for small
+budgets (docs/benchmarks.md, "Time to accuracy", measures each of its choices)."""
 
 from __future__ import annotations
 
@@ -11,11 +12,32 @@ ROUND_WEIGHTS = [
     [1.0, 0, 0, 0, 0, 0, 0],
 ]
 
-# preset -> (epochs per round, LR rule, default lr)
+# quick: one round of QUICK_ITERATIONS (or `iterations_per_round`) under a warm-up + cosine LR.
+QUICK_ITERATIONS = 4000
+QUICK_WEIGHTS = ROUND_WEIGHTS[0]  # the paper's first round; flat coarse weights measured no better
+QUICK_RULE = LRRule(rule="cosine", warmup=0.05, final=0.02)
+
+# preset -> (epochs per round, LR rule, default lr); quick's single round is by iterations.
 PRESETS: dict[str, tuple[list[int], LRRule, float]] = {
     "sceneflow": ([20, 20, 20, 30], LRRule(rule="halve_every", every=10), 1e-4),
     "drivingstereo": ([7, 7, 7, 10], LRRule(rule="constant"), 1e-4),
     "kitti": ([1200, 1200, 1200], LRRule(rule="step", at_epoch=600, factor=0.1), 1e-5),
+    "quick": ([], QUICK_RULE, 1e-3),
+}
+
+# Stage-field defaults a preset brings (a stage's own values win). The paper presets bring none: the fields'
+# own defaults are the authors'.
+PRESET_FIELDS: dict[str, dict] = {
+    "quick": {
+        "optimizer": "adamw",
+        "amsgrad": False,
+        "weight_decay": 1e-4,
+        "amp": "bf16",
+        "jitter": 0.0,
+        "batch_size": 4,
+        "crop": [128, 256],
+        "mask_loss": 0.5,
+    },
 }
 
 
@@ -24,6 +46,8 @@ def preset_rounds(preset: str, iterations: int | None = None) -> list[Round]:
     (for small runs), keeping its weights and LR rule."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}: expected one of {', '.join(PRESETS)}")
+    if preset == "quick":
+        return [Round(weights=QUICK_WEIGHTS, iterations=iterations or QUICK_ITERATIONS, lr_rule=QUICK_RULE)]
     epochs, rule, _ = PRESETS[preset]
     return [
         Round(weights=w, epochs=None if iterations else e, iterations=iterations, lr_rule=rule)

@@ -1,0 +1,80 @@
+"""Unsupervised adaptation to a target domain: a trained checkpoint, `pretrain` on the target's unlabeled pairs
+(photometric loss; the ground truth is never read by the stage), then the target EPE before and after, per LR
+and seed. The target's ground truth only scores.
+
+    python benchmarks/adaptation.py --checkpoint sf.pt --target kitti2015=/tmp/k:all \
+        --iterations 200 --crop 256 512 --batch 1 --lr 1e-4 --lr 2e-5 --seed 0 --seed 1
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import machine  # noqa: E402
+
+from esnet.allocator import retain_freed_memory  # noqa: E402
+from esnet.data import build_dataset  # noqa: E402
+from esnet.models import load_model, read_checkpoint  # noqa: E402
+from stages import get_kind  # noqa: E402
+from stages.config import ModelConfig  # noqa: E402
+from stages.evaluation import validate  # noqa: E402
+from stages.local import LocalContext  # noqa: E402
+
+KEYS = ("epe", "d1_all", "bad2")
+
+
+def score(checkpoint: Path, target) -> dict[str, float]:
+    m = validate(load_model(checkpoint), target, torch.device("cpu"))
+    return {k: round(m[k], 3) for k in KEYS}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", type=Path, required=True)
+    p.add_argument("--target", required=True, help="KIND=ROOT[:SPLIT]")
+    p.add_argument("--iterations", type=int, default=200)
+    p.add_argument("--crop", type=int, nargs=2, default=(256, 512), metavar=("H", "W"))
+    p.add_argument("--batch", type=int, default=1)
+    p.add_argument("--lr", type=float, action="append")
+    p.add_argument("--seed", type=int, action="append")
+    p.add_argument("--json", type=Path)
+    args = p.parse_args()
+    retain_freed_memory()
+    kind, _, rest = args.target.partition("=")
+    root, _, split = rest.partition(":")
+    target = build_dataset(kind, root, split or None)
+    ckpt = read_checkpoint(args.checkpoint)
+    model_cfg = ModelConfig(arch=ckpt["arch"], width=ckpt["width"], max_disp=ckpt["max_disp"])
+    before = score(args.checkpoint, target)
+    print(json.dumps({"before": before}), flush=True)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for lr in args.lr or [None]:
+            for seed in args.seed or [0]:
+                config = {"data": "t", "iterations": args.iterations, "crop": list(args.crop),
+                          "batch_size": args.batch, "runtime": {"num_workers": 1, "progress": False}}  # fmt: skip
+                if lr is not None:
+                    config["lr"] = lr
+                cfg = get_kind("pretrain").Config.model_validate(config)
+                work = Path(tmp) / f"lr{lr}-s{seed}"
+                ctx = LocalContext("adapt", cfg, model_cfg, work, {"t": target}, seed=seed, upstream=args.checkpoint)
+                t0 = time.perf_counter()
+                result = get_kind("pretrain").run(ctx)
+                after = score(result.checkpoint, target)
+                row = {"lr": cfg.lr, "seed": seed, "after": after, "seconds": round(time.perf_counter() - t0, 1)}
+                print(json.dumps(row), flush=True)
+                rows.append(row)
+    if args.json:
+        args.json.write_text(json.dumps({"machine": machine(), "before": before, "runs": rows}, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,15 @@
+# Time to accuracy: the product's small-budget recipe (`preset: quick`) for the best quarter-width ESNet this
+# 2-core CPU trains in about 10 minutes, on a fresh synthetic Scene Flow world, scored on 16 unseen test pairs.
+# `benchmarks/time_to_accuracy.py` runs it for ESNet and ESNet-M and writes the learning curve to
+# docs/benchmarks.md; `--set model.arch=esnet_m` runs the ESNet-M twin by hand.
+name: time_to_accuracy
+experiment: time-to-accuracy
+seed: 0
+model: {arch: esnet, width: 0.25}
+# val_every draws the learning curve (validation changes no weight; never part of a key).
+runtime: {num_workers: 1, threads: 2, log_every: 50, checkpoint_every: 500, val_every: 500}
+datasets:
+  sf: {kind: sceneflow, synthetic: {pairs: 1000, seed: 21, size: [384, 192], test_pairs: 16}}
+stages:
+  sf: {kind: train, data: "sf:train", val: "sf:test", preset: quick}
+  sf_test: {kind: evaluate, from: sf, data: "sf:test", visualize: 4}
