@@ -145,15 +145,20 @@ def main() -> None:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--doc", type=Path, default=ROOT / "docs" / "benchmarks.md", help="'-' to skip")
     p.add_argument("--json", type=Path)
+    p.add_argument("--add", type=Path, action="append", default=[],
+                   help="also report the results of an earlier --json (runs measured one at a time)")  # fmt: skip
     args = p.parse_args()
+    earlier = [r for path in args.add for r in json.loads(path.read_text())]
     results = []
-    for arch in args.arch or ["esnet", "esnet_m"]:
+    for arch in args.arch if args.arch is not None else ([] if args.add else ["esnet", "esnet_m"]):
         r = run_one(arch, args.workspace / arch, args.overrides)
         print(json.dumps({k: v for k, v in r.items() if k != "log_tail"}), flush=True)
         results.append(r)
-    log_to_mlflow(results, args.workspace)
+    if results:
+        log_to_mlflow(results, args.workspace)
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
+    results = earlier + results
     if str(args.doc) != "-":
         fig = ROOT / "docs" / "figures" / "time_to_accuracy.png"
         figure(results, fig)

@@ -35,6 +35,8 @@ class _Optimisation(_DataFields):
     amsgrad: bool = True
     weight_decay: Annotated[float, Field(ge=0, le=1)] = 0.0
     clip_grad_norm: Annotated[float, Field(gt=0)] | None = None
+    # Ours: after the last round, BatchNorm statistics averaged over this many batches (0 = the running averages).
+    bn_recalibrate: Annotated[int, Field(ge=0, le=100_000)] = 0
 
     @field_validator("crop")
     @classmethod

@@ -37,6 +37,7 @@ PRESET_FIELDS: dict[str, dict] = {
         "batch_size": 4,
         "crop": [128, 256],
         "mask_loss": 0.5,
+        "bn_recalibrate": 100,
     },
 }
 

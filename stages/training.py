@@ -193,6 +193,10 @@ def run_training(
                     if _stop_requested(ctx, device):
                         checkpoint()
                         raise StageStopped(f"stage {ctx.name} stopped at step {pos.step}; its checkpoint is saved")
+            if r == len(rounds) - 1 and cfg.bn_recalibrate:
+                calib = Plan(ctx.seed, len(rounds), len(data), cfg.batch_size, cfg.bn_recalibrate, ctx.rank,
+                             ctx.world_size)  # fmt: skip
+                _recalibrate_batchnorm(model, data, calib, rt.num_workers, device, cfg.amp)
             if val is not None and lead:
                 final_metrics = log_validation(pos.step)
             pos.round, pos.iteration = r + 1, 0
@@ -206,6 +210,30 @@ def run_training(
     if skipped:
         metrics["skipped_samples"] = float(skipped)
     return StageResult(checkpoint=path, metrics=metrics, seconds=seconds)
+
+
+@torch.no_grad()
+def _recalibrate_batchnorm(model: nn.Module, data, plan: Plan, num_workers: int, device, amp: str) -> None:
+    """Replace every BatchNorm's running statistics by their plain average over the plan's batches ("precise BN").
+
+    With batch 4 the running averages (momentum 0.1) follow the last ~10 batches, so a network evaluated at the end
+    of training wears the statistics of a handful of crops. Deterministic: the batches are a function of the plan,
+    and a stage resumed before the final save recalibrates again from the same saved weights.
+    """
+    norms = [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+    saved = [m.momentum for m in norms]
+    for m in norms:
+        m.reset_running_stats()
+        m.momentum = None  # cumulative average
+    model.train()
+    for batch in loader(data, plan, 0, num_workers):
+        batch.pop("_skipped")
+        if "left" in batch:
+            batch = _to_device(batch, device)
+            with autocast(device, amp):
+                model(batch["left"], batch["right"])
+    for m, momentum in zip(norms, saved, strict=True):
+        m.momentum = momentum
 
 
 def _optimiser(net: nn.Module, cfg, lr: float) -> torch.optim.Optimizer:

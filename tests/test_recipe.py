@@ -140,3 +140,34 @@ def test_esnet_m_trains_its_mask_when_asked(tmp_path, sf_root):
     ctx = context(tmp_path, sf_root, config={**RECIPE, "mask_loss": 0.5}, arch="esnet_m")
     get_kind("train").run(ctx)
     assert [k for _, k, _ in ctx.metrics if k == "train/mask_bce"]
+
+
+def test_bn_recalibration_averages_the_plans_batches_and_changes_no_learned_weight(tmp_path, sf_root):
+    from esnet.data import TrainTransform
+    from esnet.models import load_model
+    from stages.batches import Augmented, Plan, loader
+
+    plain = context(tmp_path, sf_root, config=RECIPE, name="plain")
+    calib = context(tmp_path, sf_root, config={**RECIPE, "bn_recalibrate": 3}, name="calib")
+    get_kind("train").run(plain)
+    get_kind("train").run(calib)
+    a = read_checkpoint(tmp_path / "plain" / "final.pt")["state_dict"]
+    b = read_checkpoint(tmp_path / "calib" / "final.pt")["state_dict"]
+    learned = [k for k in a if not k.endswith(("running_mean", "running_var", "num_batches_tracked"))]
+    assert all(torch.equal(a[k], b[k]) for k in learned)
+    # Independent reference: the same 3 batches through the plain network, the first BatchNorm's input averaged
+    # per channel over each batch, then over the batches (a cumulative average of batch means).
+    model = load_model(tmp_path / "plain" / "final.pt")
+    bn = next(m for m in model.modules() if isinstance(m, torch.nn.BatchNorm2d))
+    means = []
+    bn.register_forward_hook(lambda m, inp, out: means.append(inp[0].float().mean((0, 2, 3))))
+    cfg = calib.config
+    data = Augmented(calib.dataset(cfg.data), TrainTransform(cfg.crop, cfg.jitter))
+    model.train()
+    with torch.no_grad():
+        for batch in loader(data, Plan(7, 1, len(data), cfg.batch_size, 3), 0, 0):
+            model(batch["left"], batch["right"])
+    name = next(k for k in b if k.endswith("running_mean"))
+    assert len(means) == 3
+    assert torch.allclose(b[name], torch.stack(means).mean(0), atol=1e-5)
+    assert not torch.allclose(a[name], b[name])

@@ -3,6 +3,6 @@ extends: ../../base.yaml
 name: study_esnet_ds_k
 model: {arch: esnet}
 stages:
-  ds: {kind: train, data: "ds:train", preset: drivingstereo, iterations_per_round: 25, lr: 5.0e-4, batch_size: 4, crop: [128, 256]}
-  k: {kind: finetune, from: ds, data: "k:train", iterations_per_round: 20, lr: 1.0e-4, batch_size: 4, crop: [128, 256]}
+  ds: {kind: train, data: "ds:train", preset: quick, iterations_per_round: 700}
+  k: {kind: finetune, from: ds, data: "k:train", preset: quick, iterations_per_round: 250, lr: 5.0e-4}
   k_val: {kind: evaluate, from: k, data: "k:val", visualize: 4}
