@@ -7,7 +7,7 @@ experiment: time-to-accuracy
 seed: 0
 model: {arch: esnet, width: 0.25}
 # val_every draws the learning curve (validation changes no weight; never part of a key).
-runtime: {num_workers: 1, threads: 2, log_every: 50, checkpoint_every: 500, val_every: 500}
+runtime: {num_workers: 0, threads: 2, log_every: 50, checkpoint_every: 500, val_every: 500}
 datasets:
   sf: {kind: sceneflow, synthetic: {pairs: 1000, seed: 21, size: [384, 192], test_pairs: 16}}
 stages:

@@ -6,7 +6,7 @@
 experiment: study
 seed: 0
 model: {arch: esnet, width: 0.25}
-runtime: {num_workers: 1, threads: 2, log_every: 25, checkpoint_every: 250}
+runtime: {num_workers: 0, threads: 2, log_every: 25, checkpoint_every: 250}
 datasets:
   sf: {kind: sceneflow, synthetic: {pairs: 1000, seed: 21, size: [384, 192], test_pairs: 16}}
   ds: {kind: drivingstereo, synthetic: {pairs: 1000, seed: 22, size: [384, 192], test_pairs: 16}}
