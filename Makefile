@@ -25,7 +25,7 @@ test-fast: setup
 lint: setup
 	$(BIN)/ruff check esnet stages orchestrator tests benchmarks
 
-DEMO := pipelines/demo/sf_k.yaml pipelines/demo/ds_k.yaml pipelines/demo/ds_sf_k.yaml pipelines/demo/sf_ds_k.yaml
+DEMO := pipelines/demo/sf_k.yaml pipelines/demo/ds_k.yaml pipelines/demo/ds_sf_k.yaml pipelines/demo/sf_ds_k.yaml pipelines/demo/sgbm.yaml
 
 # The four demo schedules on the bundled synthetic world (shared prefixes computed once), then the comparison.
 demo: setup

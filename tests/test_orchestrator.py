@@ -268,8 +268,8 @@ def test_every_shipped_pipeline_plans_and_the_study_shares_its_prefixes(tmp_path
     result = CliRunner().invoke(main, ["plan", *map(str, shipped), "--workspace", str(tmp_path / "w")])
     assert result.exit_code == 0, result.output
     study = sorted((ROOT / "pipelines" / "study").rglob("*/*.yaml"))
-    assert len(study) == 22
+    assert len(study) == 29
     result = CliRunner().invoke(main, ["plan", *map(str, study), "--seed", "0", "--workspace", str(tmp_path / "w")])
     assert result.exit_code == 0, result.output
-    assert result.output.strip().splitlines()[-1] == "in all: 12 reuse, 56 run"
+    assert result.output.strip().splitlines()[-1] == "in all: 16 reuse, 65 run"
     assert "study_esnet_pre_sf_ds_k" in result.output and not (tmp_path / "w").exists()

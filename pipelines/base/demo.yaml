@@ -3,8 +3,8 @@
 experiment: demo-schedules
 seed: 0
 model: {arch: esnet, width: 0.25}
-runtime: {num_workers: 1, log_every: 10, checkpoint_every: 50}
+runtime: {num_workers: 0, log_every: 25, checkpoint_every: 200}
 datasets:
-  sf: {kind: sceneflow, synthetic: {pairs: 48, seed: 11, size: [384, 192], test_pairs: 6}}
-  ds: {kind: drivingstereo, synthetic: {pairs: 48, seed: 12, size: [384, 192], test_pairs: 6}}
+  sf: {kind: sceneflow, synthetic: {pairs: 300, seed: 11, size: [384, 192], test_pairs: 6}}
+  ds: {kind: drivingstereo, synthetic: {pairs: 300, seed: 12, size: [384, 192], test_pairs: 6}}
   k: {kind: kitti2015, synthetic: {pairs: 60, seed: 13, size: [448, 192], test_pairs: 4}}

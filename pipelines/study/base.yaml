@@ -1,7 +1,7 @@
 # The study's world (docs/results.md): quarter-width models on synthetic Scene Flow, DrivingStereo and KITTI,
 # run with `--seed 0 --seed 1 --seed 2`. The seed moves initialisation and data order; the worlds stay fixed.
 # Every training stage uses the product's small-budget recipe (`preset: quick`, the time-to-accuracy recipe of
-# docs/benchmarks.md) at 700 iterations per dataset and 250 for the KITTI fine-tune; every stage of the same data
+# docs/benchmarks.md) at 500 iterations per dataset and 200 for the KITTI fine-tune; every stage of the same data
 # and upstream has one config everywhere, so schedules share prefixes (and Table II's rows are Table III's stages).
 experiment: study
 seed: 0

@@ -5,6 +5,6 @@ extends: ../base.yaml
 name: study_esnet_m_sf_kstar
 model: {arch: esnet_m}
 stages:
-  sf: {kind: train, data: "sf:train", preset: quick, iterations_per_round: 700}
+  sf: {kind: train, data: "sf:train", preset: quick, iterations_per_round: 500}
   k_pre: {kind: pretrain, from: sf, data: "k:train", iterations: 200, batch_size: 1, crop: [128, 384]}
   k_val: {kind: evaluate, from: k_pre, data: "k:val", visualize: 4}

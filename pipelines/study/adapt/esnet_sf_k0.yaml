@@ -4,5 +4,5 @@ extends: ../base.yaml
 name: study_esnet_sf_k0
 model: {arch: esnet}
 stages:
-  sf: {kind: train, data: "sf:train", preset: quick, iterations_per_round: 700}
+  sf: {kind: train, data: "sf:train", preset: quick, iterations_per_round: 500}
   k_val: {kind: evaluate, from: sf, data: "k:val", visualize: 4}
