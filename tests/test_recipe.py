@@ -171,3 +171,28 @@ def test_bn_recalibration_averages_the_plans_batches_and_changes_no_learned_weig
     assert len(means) == 3
     assert torch.allclose(b[name], torch.stack(means).mean(0), atol=1e-5)
     assert not torch.allclose(a[name], b[name])
+
+
+def test_quick_preset_brings_its_field_defaults_and_a_stages_own_values_win():
+    from stages.kinds_config import FinetuneConfig, TrainConfig
+    from stages.schedule import PRESET_FIELDS, QUICK_ITERATIONS
+
+    quick = TrainConfig.model_validate({"data": "sf:train", "preset": "quick"})
+    for field, value in PRESET_FIELDS["quick"].items():
+        assert getattr(quick, field) == (tuple(value) if isinstance(value, list) else value)
+    (only,) = quick.resolved_rounds()
+    assert only.iterations == QUICK_ITERATIONS and only.lr_rule.rule == "cosine" and quick.resolved_lr() == 1e-3
+    mine = TrainConfig.model_validate({"data": "sf:train", "preset": "quick", "jitter": 0.3, "iterations_per_round": 9})
+    assert mine.jitter == 0.3 and mine.resolved_rounds()[0].iterations == 9 and mine.amp == "bf16"
+    # The paper presets bring nothing: their fields keep the authors' defaults.
+    paper = TrainConfig.model_validate({"data": "sf:train", "preset": "sceneflow"})
+    assert (paper.optimizer, paper.amsgrad, paper.jitter, paper.amp, paper.bn_recalibrate) == (
+        "adam",
+        True,
+        0.4,
+        "off",
+        0,
+    )
+    assert FinetuneConfig.model_validate({"data": "k:train", "preset": "quick"}).amp == "bf16"
+    # The resolved values enter the key: a different jitter is a different stage.
+    assert quick.key_fields() != mine.key_fields() and quick.key_fields()["jitter"] == 0.0
