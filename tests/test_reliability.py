@@ -185,13 +185,13 @@ def all_runs(c, experiment: str = "smoke"):
 
 
 def histories(c, run) -> dict[str, list[tuple[int, float]]]:
-    """Every metric of a run as [(step, value)] in logging order; timings (it_per_s) are left out."""
+    """Every metric of a run as [(step, value)] in logging order; timings (it_per_s, val/seconds) are left out."""
     out = {}
     for key in run.data.metrics:
         points = [(m.step, m.value) for m in c.get_metric_history(run.info.run_id, key)]
         steps = [s for s, _ in points]
         assert len(steps) == len(set(steps)), f"{run.data.tags.get('stage')}: {key} has duplicated steps {steps}"
-        if not key.endswith("it_per_s"):
+        if not key.endswith(("it_per_s", "seconds")):
             out[key] = sorted(points)
     return out
 
