@@ -1,4 +1,4 @@
-"""Shared fixtures: small synthetic worlds, generated once per test session."""
+"""Shared fixtures: small synthetic worlds and a migrated MLflow store, made once per test session."""
 
 import pytest
 
@@ -17,3 +17,24 @@ def kitti_root(tmp_path_factory):
     root = tmp_path_factory.mktemp("kitti")
     generate("kitti2015", root, pairs=8, seed=1, size=(320, 96), test_pairs=2)
     return root
+
+
+@pytest.fixture(scope="session")
+def store(tmp_path_factory):
+    """A migrated MLflow store to start training workspaces from (migrating one takes ~5 s)."""
+    from orchestrator.tracking import ensure_store
+
+    ws = tmp_path_factory.mktemp("store")
+    ensure_store(ws, "sqlite:///" + str(ws / "mlflow.db"))
+    return ws / "mlflow.db"
+
+
+@pytest.fixture
+def one_thread():
+    """Training in this process: one thread is several times faster on a busy 2-core machine."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

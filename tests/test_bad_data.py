@@ -35,27 +35,6 @@ def world(tmp_path_factory) -> Path:
     return root
 
 
-@pytest.fixture(scope="module")
-def store(tmp_path_factory) -> Path:
-    """A migrated MLflow store to start training workspaces from (migrating one takes ~5 s)."""
-    from orchestrator.tracking import ensure_store
-
-    ws = tmp_path_factory.mktemp("store")
-    ensure_store(ws, "sqlite:///" + str(ws / "mlflow.db"))
-    return ws / "mlflow.db"
-
-
-@pytest.fixture
-def one_thread():
-    """Training in this process: one thread is several times faster on a busy 2-core machine."""
-    import torch
-
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def truncated_png(pair) -> tuple[Path, str]:
     data = pair.left.read_bytes()
     pair.left.write_bytes(data[: len(data) // 2])

@@ -253,26 +253,6 @@ def test_data_check_of_a_good_folder_reports_pairs_and_disparity(tmp_path):
 # --------------------------------------------------------------------------------------------- pipelines
 
 
-@pytest.fixture(scope="module")
-def store(tmp_path_factory) -> Path:
-    """A migrated MLflow store to start the workspace from (migrating one takes seconds)."""
-    from orchestrator.tracking import ensure_store
-
-    ws = tmp_path_factory.mktemp("store")
-    ensure_store(ws, "sqlite:///" + str(ws / "mlflow.db"))
-    return ws / "mlflow.db"
-
-
-@pytest.fixture
-def one_thread():
-    import torch
-
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def test_pretrain_on_own_pairs_then_evaluate_where_there_is_ground_truth(tmp_path, store, one_thread):
     mine = folder(tmp_path / "mine")
     truth = folder(tmp_path / "truth", names=("x", "y"), disparity="pfm")
