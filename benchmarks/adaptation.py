@@ -3,12 +3,16 @@
 and seed. The target's ground truth only scores.
 
     python benchmarks/adaptation.py --checkpoint sf.pt --target kitti2015=/tmp/k:all \
-        --iterations 200 --crop 256 512 --batch 1 --lr 1e-4 --lr 2e-5 --seed 0 --seed 1
+        --iterations 200 --crop 256 512 --batch 1 --lr 1e-4 --lr 2e-5 --seed 0 --seed 1 \
+        --variant '' --variant batchnorm=frozen
+
+Each `--variant` is a comma-separated list of KEY=VALUE stage fields (YAML values) tried with every LR and seed.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import sys
 import tempfile
@@ -16,6 +20,7 @@ import time
 from pathlib import Path
 
 import torch
+import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine  # noqa: E402
@@ -45,6 +50,7 @@ def main() -> None:
     p.add_argument("--batch", type=int, default=1)
     p.add_argument("--lr", type=float, action="append")
     p.add_argument("--seed", type=int, action="append")
+    p.add_argument("--variant", action="append", help="KEY=VALUE[,KEY=VALUE...] stage fields ('' = defaults)")
     p.add_argument("--json", type=Path)
     args = p.parse_args()
     retain_freed_memory()
@@ -57,21 +63,28 @@ def main() -> None:
     print(json.dumps({"before": before}), flush=True)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for lr in args.lr or [None]:
-            for seed in args.seed or [0]:
-                config = {"data": "t", "iterations": args.iterations, "crop": list(args.crop),
-                          "batch_size": args.batch, "runtime": {"num_workers": 1, "progress": False}}  # fmt: skip
-                if lr is not None:
-                    config["lr"] = lr
-                cfg = get_kind("pretrain").Config.model_validate(config)
-                work = Path(tmp) / f"lr{lr}-s{seed}"
-                ctx = LocalContext("adapt", cfg, model_cfg, work, {"t": target}, seed=seed, upstream=args.checkpoint)
-                t0 = time.perf_counter()
-                result = get_kind("pretrain").run(ctx)
-                after = score(result.checkpoint, target)
-                row = {"lr": cfg.lr, "seed": seed, "after": after, "seconds": round(time.perf_counter() - t0, 1)}
-                print(json.dumps(row), flush=True)
-                rows.append(row)
+        for variant, lr, seed in itertools.product(args.variant or [""], args.lr or [None], args.seed or [0]):
+            fields = dict(kv.split("=", 1) for kv in variant.split(",") if kv)
+            config = {"data": "t", "iterations": args.iterations, "crop": list(args.crop),
+                      "batch_size": args.batch, "runtime": {"num_workers": 1, "progress": False},
+                      **{k: yaml.safe_load(v) for k, v in fields.items()}}  # fmt: skip
+            if lr is not None:
+                config["lr"] = lr
+            cfg = get_kind("pretrain").Config.model_validate(config)
+            work = Path(tmp) / f"{len(rows)}"
+            ctx = LocalContext("adapt", cfg, model_cfg, work, {"t": target}, seed=seed, upstream=args.checkpoint)
+            t0 = time.perf_counter()
+            result = get_kind("pretrain").run(ctx)
+            after = score(result.checkpoint, target)
+            row = {
+                "variant": variant,
+                "lr": cfg.lr,
+                "seed": seed,
+                "after": after,
+                "seconds": round(time.perf_counter() - t0, 1),
+            }
+            print(json.dumps(row), flush=True)
+            rows.append(row)
     if args.json:
         args.json.write_text(json.dumps({"machine": machine(), "before": before, "runs": rows}, indent=2))
 

@@ -733,7 +733,8 @@ class DeformConv2d(nn.Module):
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
-        # nn.Conv2d's default; the models re-initialise their convolutions themselves.
+        # U(-1/sqrt(fan_in), 1/sqrt(fan_in)) (kaiming_uniform with a = sqrt(5) is exactly that): the init of the
+        # deformable convolution ESNet-M's authors use, which their kaiming loop leaves alone.
         nn.init.kaiming_uniform_(self.weight, a=math.sqrt(5))
         if self.bias is not None:
             bound = 1.0 / math.sqrt(self.in_channels * self.kernel_size**2)

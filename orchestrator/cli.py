@@ -247,22 +247,25 @@ def compare(pipelines, workspace, metrics, fmt, baseline):
               help="sgbm: OpenCV's StereoSGBM (MODE_HH, holes filled), the classical baseline.")  # fmt: skip
 @click.option("--data", "data", required=True, metavar="KIND=ROOT[:SPLIT]",
               help=f"kind: {', '.join(DATASET_KINDS)}.")  # fmt: skip
+@click.option("--protocol", type=click.Choice(["devkit", "authors"]), default="devkit", show_default=True,
+              help="authors: the authors' code's EPE range, resizing, padding and batch averaging "
+                   "(sceneflow, drivingstereo, kitti2015; docs/protocols.md).")  # fmt: skip
 @click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path), help="Write metrics and pairs.")
 @click.option("--save-predictions", type=click.Path(file_okay=False, path_type=Path), help="One PFM per pair.")
 @click.option("--visualize", type=click.Path(file_okay=False, path_type=Path),
               help="One PNG per pair: prediction, truth, error; esnet_m's learned vs true occlusion.")  # fmt: skip
 @click.option("--max-pairs", type=click.IntRange(1), default=None)
 @handles_errors
-def evaluate(checkpoint, method, data, json_out, save_predictions, visualize, max_pairs):
+def evaluate(checkpoint, method, data, protocol, json_out, save_predictions, visualize, max_pairs):
     """Score a checkpoint (or, with --method sgbm, OpenCV's StereoSGBM) on a dataset with the KITTI devkit metrics
-    (pooled over pairs)."""
+    (pooled over pairs), or with --protocol authors as the authors' code scores it."""
     from .evaluate import evaluate_checkpoint
 
     if method == "network" and checkpoint is None:
         _fail(EXIT_BAD_INPUT, "--checkpoint PATH is needed to score a network (or give --method sgbm)")
     if method == "sgbm" and checkpoint is not None:
         _fail(EXIT_BAD_INPUT, "--method sgbm runs OpenCV's StereoSGBM, which takes no --checkpoint (remove it)")
-    report = evaluate_checkpoint(checkpoint, data, save_predictions, max_pairs, visualize, method)
+    report = evaluate_checkpoint(checkpoint, data, save_predictions, max_pairs, visualize, method, protocol)
     for k, v in report["metrics"].items():
         click.echo(f"{k:>24}  {v:.4f}")
     if json_out:

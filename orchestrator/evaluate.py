@@ -11,6 +11,7 @@ from esnet.allocator import retain_freed_memory
 from esnet.data import DataError, build_dataset, normalize, read_image, write_disparity_png, write_pfm
 from esnet.metrics import DisparityMetrics
 from esnet.models import load_model, predict
+from esnet.protocols import AUTHORS_KINDS, AuthorsMetrics
 from stages.evaluation import predictions, score, sgbm_predictions, visualize_pair
 
 from .spec import DATASET_KINDS
@@ -35,32 +36,41 @@ def evaluate_checkpoint(
     max_pairs: int | None,
     visualize: Path | None = None,
     method: str = "network",
+    protocol: str = "devkit",
 ) -> dict:
     """Devkit metrics of `checkpoint` on `data`, or (method `sgbm`, no checkpoint) of OpenCV's StereoSGBM with
-    esnet.classical's reference parameters."""
+    esnet.classical's reference parameters; `protocol: authors` scores as the authors' code does (per pair: the
+    pair as a batch of one)."""
     kind, root, split = parse_data(data)
+    if protocol == "authors" and kind not in AUTHORS_KINDS:
+        raise DataError(f"--protocol authors is defined for {', '.join(AUTHORS_KINDS)} only, not {kind}")
     dataset = build_dataset(kind, root, split)
     if method == "sgbm":
         produced = sgbm_predictions(dataset, None, max_pairs)
     else:
         retain_freed_memory()
-        produced = predictions(load_model(checkpoint), dataset, torch.device("cpu"), max_pairs)
+        produced = predictions(load_model(checkpoint), dataset, torch.device("cpu"), max_pairs, protocol)
     pairs, results = [], []
     for i, r in enumerate(produced):
         results.append(r)
         if visualize is not None:
             visualize_pair(r, visualize, i)
         entry = {"id": r.sample["id"]}
-        if "disparity" in r.sample:
+        if "disparity" in r.sample and protocol == "authors":
+            a = AuthorsMetrics(1)
+            a.update(r.disparity, r.sample["disparity"], r.sample["valid"])
+            entry.update(a.compute())
+        elif "disparity" in r.sample:
             m = DisparityMetrics()
             m.update(r.disparity, r.sample["disparity"], r.sample["valid"], r.sample.get("fg"))
             entry.update(m.compute())
         pairs.append(entry)
         if save_predictions is not None:
             write_pfm(save_predictions / f"{r.sample['id']}.pfm", r.disparity.astype(np.float32))
-    metrics = score(results)
+    metrics = score(results, protocol=protocol, kind=kind)
     shown = None if checkpoint is None else str(checkpoint)
-    return {"checkpoint": shown, "method": method, "data": data, "metrics": metrics, "pairs": pairs}
+    report = {"checkpoint": shown, "method": method, "data": data, "metrics": metrics, "pairs": pairs}
+    return report if protocol == "devkit" else {**report, "protocol": protocol}
 
 
 def predict_pair(checkpoint: Path, left: Path, right: Path, out: Path) -> np.ndarray:

@@ -944,6 +944,16 @@ def _stage(
         ref = getattr(config, field_name, None)
         if ref is not None:
             _check_ref(name, kind, field_name, ref, fields[field_name].at, datasets)
+    if getattr(config, "protocol", "devkit") == "authors":
+        from esnet.protocols import AUTHORS_KINDS
+
+        ds = datasets[config.data.dataset]
+        if ds.kind not in AUTHORS_KINDS:
+            raise SpecError(
+                fields["data"].at,
+                f"stage '{name}': `protocol: authors` is defined for {', '.join(AUTHORS_KINDS)} data only, "
+                f"not {ds.kind} dataset '{ds.name}' (use `protocol: devkit`)",
+            )
     from_at = fields["from"].at if upstream is not None else None
     if from_at is not None and not getattr(config, "uses_network", True):
         raise SpecError(

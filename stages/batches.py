@@ -51,6 +51,11 @@ def collate(items: list[dict]) -> dict:
     return batch
 
 
+def epoch_batches(n: int, batch_size: int, drop_last: bool = True) -> int:
+    """Batches in one epoch of `n` samples."""
+    return max(1, n // batch_size if drop_last else -(-n // batch_size))
+
+
 @dataclass(frozen=True)
 class Plan:
     """Batches of one round: `n` samples, `batch_size` per global batch, `total` iterations."""
@@ -62,10 +67,11 @@ class Plan:
     total: int
     rank: int = 0
     world_size: int = 1
+    drop_last: bool = True  # False: an epoch ends with the partial batch (the authors' KITTI fine-tuning)
 
     @property
     def per_epoch(self) -> int:
-        return max(1, self.n // self.batch_size)  # drop_last: every global batch is full
+        return epoch_batches(self.n, self.batch_size, self.drop_last)
 
     def epoch_of(self, iteration: int) -> int:
         return iteration // self.per_epoch

@@ -12,9 +12,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from esnet.data import EvalTransform, write_image
+from esnet.data import EvalTransform, normalize, write_image
 from esnet.metrics import DisparityMetrics, occlusion_mask_quality
 from esnet.models import predict
+from esnet.protocols import AUTHORS_BATCH, AuthorsMetrics, authors_geometry
 from esnet.visualize import colorize_disparity, error_map, gray, panel
 
 
@@ -27,8 +28,17 @@ class PairResult:
     visibility: np.ndarray | None
 
 
-def predictions(model: nn.Module, dataset, device: torch.device, max_pairs: int | None = None) -> Iterator[PairResult]:
-    """Predict every pair (the first `max_pairs`) at full size, one at a time."""
+PROTOCOLS = ("devkit", "authors")
+
+
+def predictions(
+    model: nn.Module, dataset, device: torch.device, max_pairs: int | None = None, protocol: str = "devkit"
+) -> Iterator[PairResult]:
+    """Predict every pair (the first `max_pairs`) at full size, one at a time. `protocol: authors` brings the views
+    to the network size and the prediction back as the authors' code does (esnet.protocols)."""
+    if protocol == "authors":
+        yield from _authors_predictions(model, dataset, device, max_pairs)
+        return
     transform = EvalTransform()
     n = len(dataset) if max_pairs is None else min(max_pairs, len(dataset))
     for i in range(n):
@@ -38,6 +48,26 @@ def predictions(model: nn.Module, dataset, device: torch.device, max_pairs: int 
         pred = predict(model, left, right)
         vis = None if pred.visibility is None else pred.visibility[0, 0].float().cpu().numpy()
         yield PairResult(raw, pred.disparity[0, 0].float().cpu().numpy(), vis)
+
+
+# A black pixel after ImageNet normalisation: the authors pad KITTI's raw images with black.
+_BLACK = normalize(np.zeros((1, 1, 3), np.uint8))[0, 0].tolist()
+
+
+def _authors_predictions(model: nn.Module, dataset, device: torch.device, max_pairs: int | None):
+    """The authors' geometry (resize for Scene Flow / DrivingStereo, black top/left padding for KITTI); the
+    prediction and ESNet-M's visibility come back at the image's size."""
+    transform = EvalTransform()
+    n = len(dataset) if max_pairs is None else min(max_pairs, len(dataset))
+    for i in range(n):
+        raw = dataset[i]
+        t = transform(raw)
+        left, right = t["left"][None].to(device), t["right"][None].to(device)
+        geo = authors_geometry(dataset.name, *left.shape[-2:])
+        pred = predict(model, geo.to_network(left, _BLACK), geo.to_network(right, _BLACK))
+        disparity = geo.disparity_back(pred.disparity.float())
+        vis = None if pred.visibility is None else geo.mask_back(pred.visibility.float())[0, 0].cpu().numpy()
+        yield PairResult(raw, disparity[0, 0].cpu().numpy(), vis)
 
 
 def sgbm_predictions(dataset, params=None, max_pairs: int | None = None) -> Iterator[PairResult]:
@@ -51,8 +81,14 @@ def sgbm_predictions(dataset, params=None, max_pairs: int | None = None) -> Iter
         yield PairResult(raw, sgbm_disparity(raw["left"], raw["right"], params), None)
 
 
-def score(results, max_disp: float | None = None) -> dict[str, float]:
-    """DisparityMetrics over PairResults; with ESNet-M and a true occlusion mask, also the mask's quality."""
+def score(
+    results, max_disp: float | None = None, protocol: str = "devkit", kind: str | None = None
+) -> dict[str, float]:
+    """DisparityMetrics over PairResults; with ESNet-M and a true occlusion mask, also the mask's quality.
+    `protocol: authors` scores EPE and D1 by the authors' rules and batch averaging for dataset `kind`
+    (esnet.protocols.AuthorsMetrics) instead; the mask's quality is the same under both."""
+    if protocol == "authors":
+        return _score_authors(results, kind)
     metrics = DisparityMetrics(max_disp=max_disp)
     probs, truths = [], []
     for r in results:
@@ -61,6 +97,24 @@ def score(results, max_disp: float | None = None) -> dict[str, float]:
             metrics.update(r.disparity, s["disparity"], s["valid"], s.get("fg"))
         if r.visibility is not None and "occlusion" in s:
             probs.append(1.0 - r.visibility.ravel())  # occlusion probability
+            truths.append(s["occlusion"].ravel())
+    out = metrics.compute()
+    if probs:
+        out.update(occlusion_mask_quality(np.concatenate(probs), np.concatenate(truths)))
+    return out
+
+
+def _score_authors(results, kind: str | None) -> dict[str, float]:
+    if kind not in AUTHORS_BATCH:
+        raise ValueError(f"the authors' protocol is defined for {', '.join(AUTHORS_BATCH)} only, not {kind!r}")
+    metrics = AuthorsMetrics(AUTHORS_BATCH[kind])
+    probs, truths = [], []
+    for r in results:
+        s = r.sample
+        if "disparity" in s:
+            metrics.update(r.disparity, s["disparity"], s["valid"])
+        if r.visibility is not None and "occlusion" in s:
+            probs.append(1.0 - r.visibility.ravel())
             truths.append(s["occlusion"].ravel())
     out = metrics.compute()
     if probs:

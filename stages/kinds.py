@@ -109,11 +109,12 @@ class Evaluate:
     def run(self, ctx: StageContext) -> StageResult:
         cfg: EvaluateConfig = ctx.config
         started = time.perf_counter()
+        dataset = ctx.dataset(cfg.data)
         if cfg.method == "sgbm":  # the classical baseline: no weights, no device
-            results = sgbm_predictions(ctx.dataset(cfg.data), cfg.sgbm.params(), cfg.max_pairs)
+            results = sgbm_predictions(dataset, cfg.sgbm.params(), cfg.max_pairs)
         else:
             device = set_up(cfg.runtime, ctx.seed)
-            results = predictions(_model_for(ctx, device), ctx.dataset(cfg.data), device, cfg.max_pairs)
+            results = predictions(_model_for(ctx, device), dataset, device, cfg.max_pairs, cfg.protocol)
         folder = ctx.work_dir / "visualizations"
         artifacts: list[Path] = []
 
@@ -125,7 +126,7 @@ class Evaluate:
                     artifacts.append(visualize_pair(r, folder, i))
                 yield r
 
-        metrics = score(with_pictures(results))
+        metrics = score(with_pictures(results), protocol=cfg.protocol, kind=dataset.name)
         ctx.log_metrics({f"eval/{k}": v for k, v in metrics.items()}, 0)
         return StageResult(None, metrics, time.perf_counter() - started, artifacts)
 

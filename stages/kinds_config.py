@@ -27,16 +27,45 @@ class _Optimisation(_DataFields):
     batch_size: Annotated[int, Field(gt=0, le=4096)] = 4
     crop: Crop = (256, 512)
     kitti_crop_rule: bool | None = None  # None: on for kitti2015 data (y in [H/4, H - h])
+    # Lowest top row of a crop (the authors' DrivingStereo loader: 120); clamped to H - h on short images.
+    crop_top: Annotated[int, Field(ge=0, le=100_000)] = 0
+    # The authors' (utils/preprocess.py): every pair's views are darkened, desaturated and flattened towards grey
+    # by factors in [1 - jitter, 1], in random order, then PCA lighting noise (sigma `lighting`), each view drawn
+    # on its own. `symmetric`: factors in [1 - jitter, 1 + jitter], fixed order, clipped, no lighting (ours).
+    # `jitter: 0` turns colour augmentation off altogether.
     jitter: Annotated[float, Field(ge=0, le=1)] = 0.4
+    jitter_style: Literal["authors", "symmetric"] = "authors"
+    lighting: Annotated[float, Field(ge=0, le=1)] = 0.1
+    # The authors' loaders keep an epoch's last partial batch (DataLoader's default).
+    drop_last: bool = False
     on_bad_sample: Literal["error", "skip"] = "error"
     amp: Literal["off", "bf16"] = "off"
-    # The authors': Adam (0.9, 0.999) with amsgrad, no weight decay, no clipping.
+    # The authors': Adam (0.9, 0.999) with amsgrad, no weight decay, no clipping (KITTI fine-tuning: no amsgrad).
     optimizer: Literal["adam", "adamw"] = "adam"
     amsgrad: bool = True
     weight_decay: Annotated[float, Field(ge=0, le=1)] = 0.0
     clip_grad_norm: Annotated[float, Field(gt=0)] | None = None
+    # The authors build one Adam for all rounds: its moments carry over, the LR restarts with each round's rule.
+    # `restart`: a fresh optimiser per round.
+    optimizer_state: Literal["carry", "restart"] = "carry"
+    # The authors' encoder sees the left and the right view in separate passes, so BatchNorm normalises each view
+    # by its own statistics in training; `joint`: one pass over both (a batch of 2B; ours, a little faster).
+    view_batchnorm: Literal["per_view", "joint"] = "per_view"
+    # The model handed on: the final weights, or those of the best validation (`val` needed; the authors keep
+    # `model_best` by EPE, and by the 3-px error on KITTI). `select_metric` unset: d1_all on kitti2015, else epe.
+    select: Literal["final", "best_val"] = "final"
+    select_metric: Literal["epe", "d1_all", "bad2"] | None = None
     # Ours: after the last round, BatchNorm statistics averaged over this many batches (0 = the running averages).
     bn_recalibrate: Annotated[int, Field(ge=0, le=100_000)] = 0
+    # Ours: `frozen` keeps every BatchNorm on its running statistics while the weights train (for adapting a
+    # trained network with small batches, where per-batch statistics are noise); `train` is the authors'.
+    batchnorm: Literal["train", "frozen"] = "train"
+
+    @model_validator(mode="after")
+    def _best_needs_val(self):
+        if self.select == "best_val" and self.val is None:
+            raise ValueError("`select: best_val` needs a `val:` dataset to choose by (or `select: final`)")
+        return self
 
     @field_validator("crop")
     @classmethod
@@ -62,6 +91,8 @@ class TrainConfig(_Optimisation):
     def _preset_fields(cls, data):
         if isinstance(data, dict) and data.get("preset") in PRESET_FIELDS:
             data = {**PRESET_FIELDS[data["preset"]], **data}
+            if data["preset"] == "kitti" and data.get("val") is not None and "select" not in data:
+                data["select"] = "best_val"  # kitti_finetune.py hands on best.tar, the best validation epoch
         return data
 
     @model_validator(mode="after")
@@ -180,6 +211,12 @@ class EvaluateConfig(_DataFields):
     visualize: Annotated[int, Field(ge=0, le=100)] = 4
     method: Literal["network", "sgbm"] = "network"
     sgbm: SGBMConfig = SGBMConfig()
+    # `devkit` (default): KITTI devkit metrics at the image's own size, counts pooled over all pairs (esnet.metrics).
+    # `authors`: the authors' code's protocol, to compare with the paper's numbers like for like (esnet.protocols,
+    # docs/protocols.md): EPE over 0 < gt < 192, Scene Flow / DrivingStereo resized to multiples of 64 and back
+    # (disparity x width ratio), KITTI padded with black at the top/left, D1 >= 3 px and >= 5 %, values averaged
+    # per batch (4 pairs; 8 on KITTI). For sceneflow, drivingstereo and kitti2015 data only.
+    protocol: Literal["devkit", "authors"] = "devkit"
 
     @model_validator(mode="after")
     def _sgbm_only_for_sgbm(self) -> EvaluateConfig:
@@ -195,6 +232,8 @@ class EvaluateConfig(_DataFields):
         out = super().key_fields()
         if self.method == "network":  # the keys of network evaluations stay what they were before `method`
             del out["method"], out["sgbm"]
+        if self.protocol == "devkit":  # and those of devkit evaluations what they were before `protocol`
+            del out["protocol"]
         return out
 
 

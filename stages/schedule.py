@@ -25,9 +25,12 @@ PRESETS: dict[str, tuple[list[int], LRRule, float]] = {
     "quick": ([], QUICK_RULE, 1e-3),
 }
 
-# Stage-field defaults a preset brings (a stage's own values win). The paper presets bring none: the fields'
-# own defaults are the authors'.
+# Stage-field defaults a preset brings (a stage's own values win). The paper presets bring where the authors' code
+# departs from the fields' own defaults (which are the authors' Scene Flow training): their DrivingStereo loader's
+# crop rule, and kitti_finetune.py's batch 8, Adam without amsgrad and no colour augmentation (docs/fidelity.md).
 PRESET_FIELDS: dict[str, dict] = {
+    "drivingstereo": {"crop_top": 120},
+    "kitti": {"batch_size": 8, "amsgrad": False, "jitter": 0.0},
     "quick": {
         "optimizer": "adamw",
         "amsgrad": False,

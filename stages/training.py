@@ -20,7 +20,7 @@ from esnet.data import TrainTransform
 from esnet.models import build_model, read_checkpoint, save_model
 
 from .base import StageContext, StageResult, StageStopped
-from .batches import Augmented, Plan, loader
+from .batches import Augmented, Plan, epoch_batches, loader
 from .config import Round
 from .evaluation import validate
 from .runtime import autocast, rng_state, set_rng_state, set_up
@@ -95,16 +95,21 @@ def run_training(
     if rt.compile:
         net = torch.compile(net)
 
-    data = Augmented(raw, TrainTransform(cfg.crop, cfg.jitter, _kitti_rule(cfg, raw)), cfg.on_bad_sample)
+    transform = TrainTransform(cfg.crop, cfg.jitter, _kitti_rule(cfg, raw), style=cfg.jitter_style,
+                               lighting=cfg.lighting, crop_top=cfg.crop_top)  # fmt: skip
+    data = Augmented(raw, transform, cfg.on_bad_sample)
     val = ctx.dataset(cfg.val) if cfg.val is not None else None
+    model.per_view_norm = cfg.view_batchnorm == "per_view"
+    select = _Selection(cfg, val, ctx.work_dir / "best.pt") if cfg.select == "best_val" else None
 
     pos, seconds, skipped = Position(), 0.0, 0
-    optimiser = None
     if state is not None:
         model.load_state_dict(state["model"])
         pos = Position(**state["position"])
         seconds, skipped = state["seconds"], state.get("skipped", 0)
         set_rng_state(state["rng"])
+        if select is not None:
+            select.best = state.get("best")
     final_metrics: dict[str, float] = {}
     lead = ctx.rank == 0
 
@@ -121,6 +126,7 @@ def run_training(
                     # The running sums of the next log point, so a resumed run logs the values an uninterrupted
                     # one logs even when checkpoints and log points do not line up.
                     "meter": {"sums": dict(meter.sums), "count": meter.count},
+                    "best": select.best if select is not None else None,
                 },
                 pos.step,
             )
@@ -133,27 +139,32 @@ def run_training(
 
     started = time.perf_counter()
     bar = tqdm(
-        total=sum(_round_length(r, data, cfg.batch_size) for r in rounds),
+        total=sum(_round_length(r, data, cfg.batch_size, cfg.drop_last) for r in rounds),
         initial=pos.step,
         disable=not (lead and rt.progress and sys.stderr.isatty()),
         desc=ctx.name,
         dynamic_ncols=True,
     )
+    # One optimiser for all rounds (`carry`, the authors'), or a fresh one per round (`restart`); the LR restarts
+    # with each round's rule either way.
+    optimiser = _optimiser(net, cfg, lr)
+    if state is not None and (cfg.optimizer_state == "carry" or pos.iteration > 0):
+        optimiser.load_state_dict(state["optimizer"])
+    first_round = pos.round
     with bar:
         for r in range(pos.round, len(rounds)):
             rnd = rounds[r]
-            plan = Plan(ctx.seed, r, len(data), cfg.batch_size, _round_length(rnd, data, cfg.batch_size),
-                        ctx.rank, ctx.world_size)  # fmt: skip
-            # The LR and Adam's moments restart each round, as the authors run every round as a fresh training.
-            optimiser = _optimiser(net, cfg, lr)
+            plan = Plan(ctx.seed, r, len(data), cfg.batch_size, _round_length(rnd, data, cfg.batch_size, cfg.drop_last),
+                        ctx.rank, ctx.world_size, cfg.drop_last)  # fmt: skip
+            if cfg.optimizer_state == "restart" and r > first_round:
+                optimiser = _optimiser(net, cfg, lr)
             meter = _Meter()
             if state is not None and pos.round == r and pos.iteration > 0:
-                optimiser.load_state_dict(state["optimizer"])
                 saved = state.get("meter") or {}  # absent in checkpoints of earlier versions
                 meter.sums, meter.count = dict(saved.get("sums", {})), int(saved.get("count", 0))
             state = None
             if pos.iteration < plan.total:
-                net.train()
+                _train_mode(net, cfg.batchnorm)
                 for batch in loader(data, plan, pos.iteration, rt.num_workers):
                     epoch = plan.epoch_of(pos.iteration)
                     for group in optimiser.param_groups:
@@ -183,9 +194,14 @@ def run_training(
                             logged["skipped_samples"] = skipped
                         ctx.log_metrics({f"train/{k}": v for k, v in logged.items()}, pos.step)
                         bar.set_postfix(round=r + 1, epoch=epoch + 1, loss=f"{logged.get('loss', float('nan')):.3f}")
-                    if val is not None and lead and rt.val_every and pos.step % rt.val_every == 0:
-                        if pos.iteration < plan.total:  # the round's end validates below
-                            log_validation(pos.step)
+                    # Selection looks at epoch ends only (the authors' cadence), so the model handed on does not
+                    # depend on `val_every`, which only draws the curve.
+                    due_curve = bool(rt.val_every) and pos.step % rt.val_every == 0
+                    due_select = select is not None and pos.iteration % plan.per_epoch == 0
+                    if val is not None and lead and (due_curve or due_select) and pos.iteration < plan.total:
+                        metrics = log_validation(pos.step)  # the round's end validates below
+                        if due_select:
+                            select.consider(metrics, model, ctx, pos.step)
                     # Epoch ends are not save points: on small worlds they cost more than the training they
                     # protect. The round's end is, so validation and the next round start from a saved state.
                     if pos.step % rt.checkpoint_every == 0 or pos.iteration == plan.total:
@@ -199,17 +215,34 @@ def run_training(
                 _recalibrate_batchnorm(model, data, calib, rt.num_workers, device, cfg.amp)
             if val is not None and lead:
                 final_metrics = log_validation(pos.step)
+                if select is not None:
+                    select.consider(final_metrics, model, ctx, pos.step)
             pos.round, pos.iteration = r + 1, 0
 
     seconds += time.perf_counter() - started
     path = None
     if lead:
+        if select is not None:
+            # The best validation's weights are handed on; the last ones stay beside them as last.pt.
+            save_model(model, ctx.work_dir / "last.pt", stage=ctx.name, seed=ctx.seed, steps=pos.step)
+            model.load_state_dict(read_checkpoint(select.path)["state_dict"])
+            final_metrics = select.best["metrics"]
         path = save_model(model, ctx.work_dir / "final.pt", stage=ctx.name, seed=ctx.seed, steps=pos.step)
     metrics = {f"val_{k}": v for k, v in final_metrics.items()}
+    if select is not None and lead:
+        metrics["selected_step"] = float(select.best["step"])
     metrics["steps"] = float(pos.step)
     if skipped:
         metrics["skipped_samples"] = float(skipped)
     return StageResult(checkpoint=path, metrics=metrics, seconds=seconds)
+
+
+def _train_mode(net: nn.Module, batchnorm: str) -> None:
+    net.train()
+    if batchnorm == "frozen":
+        for m in net.modules():
+            if isinstance(m, nn.modules.batchnorm._BatchNorm):
+                m.eval()
 
 
 @torch.no_grad()
@@ -241,8 +274,29 @@ def _optimiser(net: nn.Module, cfg, lr: float) -> torch.optim.Optimizer:
     return kind(net.parameters(), lr=lr, betas=(0.9, 0.999), amsgrad=cfg.amsgrad, weight_decay=cfg.weight_decay)
 
 
-def _round_length(rnd: Round, data, batch_size: int) -> int:
-    return rnd.iterations if rnd.iterations is not None else rnd.epochs * max(1, len(data) // batch_size)
+def _round_length(rnd: Round, data, batch_size: int, drop_last: bool) -> int:
+    if rnd.iterations is not None:
+        return rnd.iterations
+    return rnd.epochs * epoch_batches(len(data), batch_size, drop_last)
+
+
+class _Selection:
+    """`select: best_val`: the weights of the lowest validation `metric` so far, kept in `path`.
+
+    `best` ({value, step, metrics}) travels in the training checkpoint. A kill between writing `path` and the next
+    checkpoint is harmless: the replay reaches the same validation with the same weights and writes it again.
+    """
+
+    def __init__(self, cfg, val, path) -> None:
+        self.metric = cfg.select_metric or ("d1_all" if getattr(val, "name", "") == "kitti2015" else "epe")
+        self.path = path
+        self.best: dict | None = None
+
+    def consider(self, metrics: dict[str, float], model: nn.Module, ctx: StageContext, step: int) -> None:
+        value = metrics[self.metric]
+        if self.best is None or value < self.best["value"]:
+            save_model(model, self.path, stage=ctx.name, seed=ctx.seed, steps=step)
+            self.best = {"value": value, "step": step, "metrics": dict(metrics)}
 
 
 def _to_device(batch: dict, device: torch.device) -> dict:

@@ -162,13 +162,15 @@ def test_bn_recalibration_averages_the_plans_batches_and_changes_no_learned_weig
     means = []
     bn.register_forward_hook(lambda m, inp, out: means.append(inp[0].float().mean((0, 2, 3))))
     cfg = calib.config
-    data = Augmented(calib.dataset(cfg.data), TrainTransform(cfg.crop, cfg.jitter))
+    tf = TrainTransform(cfg.crop, cfg.jitter, style=cfg.jitter_style, lighting=cfg.lighting, crop_top=cfg.crop_top)
+    data = Augmented(calib.dataset(cfg.data), tf)
+    model.per_view_norm = cfg.view_batchnorm == "per_view"  # as the trainer sets it
     model.train()
     with torch.no_grad():
         for batch in loader(data, Plan(7, 1, len(data), cfg.batch_size, 3), 0, 0):
             model(batch["left"], batch["right"])
     name = next(k for k in b if k.endswith("running_mean"))
-    assert len(means) == 3
+    assert len(means) == 3 * (2 if model.per_view_norm else 1)  # per view: one call per view and batch
     assert torch.allclose(b[name], torch.stack(means).mean(0), atol=1e-5)
     assert not torch.allclose(a[name], b[name])
 

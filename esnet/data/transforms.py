@@ -21,6 +21,7 @@ __all__ = [
     "IMAGENET_STD",
     "EvalTransform",
     "TrainTransform",
+    "authors_color_jitter",
     "color_jitter",
     "denormalize",
     "normalize",
@@ -35,6 +36,11 @@ _MEAN = np.asarray(IMAGENET_MEAN, np.float32)
 _STD = np.asarray(IMAGENET_STD, np.float32)
 _MASK_KEYS = ("valid", "valid_noc", "occlusion", "fg")
 _LUMA = (0.299, 0.587, 0.114)  # the weights cv2's RGB2GRAY uses
+# ImageNet's RGB principal components (AlexNet's lighting noise): eigenvalues, eigenvectors as columns.
+_PCA_EIGVAL = np.asarray([0.2175, 0.0188, 0.0045], np.float32)
+_PCA_EIGVEC = np.asarray(
+    [[-0.5675, 0.7192, 0.4009], [-0.5808, -0.0045, -0.8140], [-0.5836, -0.6948, 0.4203]], np.float32
+)
 
 
 def _spatial_keys(sample: Mapping) -> list[str]:
@@ -42,18 +48,20 @@ def _spatial_keys(sample: Mapping) -> list[str]:
     return [k for k, v in sample.items() if isinstance(v, np.ndarray) and v.ndim >= 2 and v.shape[:2] == hw]
 
 
-def random_crop(sample: Mapping, size: tuple[int, int], rng: np.random.Generator, kitti_rule: bool = False) -> dict:
+def random_crop(
+    sample: Mapping, size: tuple[int, int], rng: np.random.Generator, kitti_rule: bool = False, top: int = 0
+) -> dict:
     """Crop every (H, W[, C]) array of ``sample`` to ``size = (h, w)`` at the same random offset.
 
-    The offset is y uniform in [0, H - h] (KITTI rule: [H // 4, H - h], falling back to [0, H - h]
-    when the image is too short for it) and x uniform in [0, W - w]; y then x are always drawn.
+    The offset is y uniform in [top, H - h] (KITTI rule: [H // 4, H - h]; either lower bound falls back
+    towards 0 when the image is too short for it) and x uniform in [0, W - w]; y then x are always drawn.
     An image smaller than the crop is zero-padded at the bottom/right (images 0 = black, disparity 0,
     masks False, so padded pixels are invalid); zeros rather than edge replication so that no fake
     texture is created for the photometric loss to match. Non-array entries are copied unchanged.
     """
     h, w = int(size[0]), int(size[1])
     H, W = sample["left"].shape[:2]
-    lo_y = min(H // 4, max(H - h, 0)) if kitti_rule else 0
+    lo_y = min(max(H // 4 if kitti_rule else 0, top), max(H - h, 0))
     y = int(rng.integers(lo_y, max(H - h, 0) + 1))
     x = int(rng.integers(0, max(W - w, 0) + 1))
     out = dict(sample)
@@ -96,6 +104,45 @@ def color_jitter(
     grey = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
     img = cv2.addWeighted(img, fs, cv2.merge((grey, grey, grey)), 1.0 - fs, 0.0)
     np.clip(img, 0.0, 1.0, out=img)
+    return img
+
+
+def authors_color_jitter(
+    image: np.ndarray,
+    rng: np.random.Generator,
+    strength: float = 0.4,
+    lighting: float = 0.1,
+    mean_luma: float | None = None,
+) -> np.ndarray:
+    """The authors' colour augmentation (ESNet's utils/preprocess.py) on one (H, W, 3) RGB view.
+
+    Input uint8 (0..255) or float in [0, 1]; returns float32 (H, W, 3), not clipped (theirs is not). Brightness
+    (towards black), contrast (towards the mean luminance) and saturation (towards the per-pixel luminance) each
+    blend by alpha ~ U(0, strength), so every factor lies in [1 - strength, 1], in a random order; then
+    AlexNet's PCA lighting noise adds eigvec @ (N(0, lighting) * eigval) to each channel. Draws, always: the
+    order (a permutation of 3), three alphas, three normals.
+
+    ``mean_luma``: the mean luminance in [0, 1] of the uncropped view. Theirs augments the whole image and then
+    crops; every step but contrast is per pixel, and contrast's mean only scales with brightness, so augmenting
+    the crop with the full image's mean gives their result at a fraction of the cost.
+    """
+    order = rng.permutation(3)
+    alphas = rng.uniform(0.0, strength, 3) if strength > 0 else np.zeros(3)
+    noise = rng.normal(0.0, lighting, 3) if lighting > 0 else np.zeros(3)
+    img = _to_unit_float(image, copy=True)
+    mean = float(np.dot(cv2.mean(img)[:3], _LUMA)) if mean_luma is None else float(mean_luma)
+    for op in order:
+        a = float(alphas[op])
+        if op == 0:  # brightness: blend with black
+            img *= 1.0 - a
+            mean *= 1.0 - a
+        elif op == 1:  # contrast: blend with the mean grey level
+            img *= 1.0 - a
+            img += a * mean
+        else:  # saturation: blend with the per-pixel grey image (luminance, hence the mean, unchanged)
+            grey = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+            img = cv2.addWeighted(img, 1.0 - a, cv2.merge((grey, grey, grey)), a, 0.0)
+    img += _PCA_EIGVEC @ (noise.astype(np.float32) * _PCA_EIGVAL)
     return img
 
 
@@ -218,21 +265,45 @@ class TrainTransform:
     jitter factors for the left view, then three for the right view.
     """
 
-    def __init__(self, crop: tuple[int, int], jitter: float = 0.4, kitti_rule: bool = False) -> None:
+    def __init__(
+        self,
+        crop: tuple[int, int],
+        jitter: float = 0.4,
+        kitti_rule: bool = False,
+        style: str = "symmetric",
+        lighting: float = 0.1,
+        crop_top: int = 0,
+    ) -> None:
+        if style not in ("authors", "symmetric"):
+            raise ValueError(f"unknown jitter style {style!r}: expected 'authors' or 'symmetric'")
         self.crop = (int(crop[0]), int(crop[1]))
         self.jitter = float(jitter)
         self.kitti_rule = bool(kitti_rule)
+        self.style = style
+        self.lighting = float(lighting) if style == "authors" else 0.0
+        self.crop_top = int(crop_top)
 
     def __call__(self, sample: Mapping, rng: np.random.Generator) -> dict:
-        s = random_crop(sample, self.crop, rng, kitti_rule=self.kitti_rule)
+        authors = self.style == "authors" and self.jitter > 0  # jitter 0: no colour augmentation at all
+        # The authors' contrast uses the whole image's mean, taken before the crop.
+        means = [np.dot(cv2.mean(sample[k])[:3], _LUMA) / 255.0 for k in ("left", "right")] if authors else None
+        s = random_crop(sample, self.crop, rng, kitti_rule=self.kitti_rule, top=self.crop_top)
         views = []
-        for key in ("left", "right"):
-            img = color_jitter(s[key], rng, self.jitter, self.jitter, self.jitter) if self.jitter > 0 else s[key]
+        for i, key in enumerate(("left", "right")):
+            if authors:
+                img = authors_color_jitter(s[key], rng, self.jitter, self.lighting, means[i])
+            elif self.jitter > 0:
+                img = color_jitter(s[key], rng, self.jitter, self.jitter, self.jitter)
+            else:
+                img = s[key]
             views.append(img)
         return _to_tensors(s, *views)
 
     def __repr__(self) -> str:
-        return f"TrainTransform(crop={self.crop}, jitter={self.jitter}, kitti_rule={self.kitti_rule})"
+        return (
+            f"TrainTransform(crop={self.crop}, jitter={self.jitter}, kitti_rule={self.kitti_rule}, "
+            f"style={self.style!r}, lighting={self.lighting}, crop_top={self.crop_top})"
+        )
 
 
 class EvalTransform:

@@ -135,13 +135,13 @@ def upsample_to(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
 
 
 def init_weights(module: nn.Module) -> None:
-    """Kaiming-normal conv weights and zero biases, as the authors initialise."""
+    """Kaiming-normal conv weights and zero biases, as the authors initialise (not the deformable convolutions)."""
     for m in module.modules():
         if isinstance(m, IConv):
             # Held in conv layout: fan_out here is the transposed conv's fan_in (cout * 9), as the authors init.
             nn.init.kaiming_normal_(m.weight, mode="fan_out")
             nn.init.zeros_(m.bias)
-        elif isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)) or type(m).__name__ == "DeformConv2d":
+        elif isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)):  # DeformConv2d keeps its own init, as theirs does
             nn.init.kaiming_normal_(m.weight)
             if getattr(m, "bias", None) is not None:
                 nn.init.zeros_(m.bias)

@@ -48,12 +48,17 @@ class Encoder(nn.Module):
         self.conv5 = nn.Sequential(ResBlock(ch(512), ch(512), 2), ResBlock(ch(512), ch(512)))
         self.conv6 = nn.Sequential(ResBlock(ch(512), ch(1024), 2), ResBlock(ch(1024), ch(1024)))
 
-    def forward(self, left: torch.Tensor, right: torch.Tensor) -> dict[str, torch.Tensor]:
-        b = left.shape[0]
-        # One pass over both views: the shared weights see a batch of 2B (BatchNorm statistics included).
-        c1 = self.conv1(torch.cat([left, right]))
+    def _stem(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        c1 = self.conv1(x)
         c2 = self.conv2(c1)
-        c3 = self.conv3(c2)
+        return c1, c2, self.conv3(c2)
+
+    def forward(self, left: torch.Tensor, right: torch.Tensor, per_view: bool = False) -> dict[str, torch.Tensor]:
+        b = left.shape[0]
+        if per_view:  # the authors' training: one pass per view, so BatchNorm normalises each view on its own
+            c1, c2, c3 = (torch.cat(pair) for pair in zip(self._stem(left), self._stem(right), strict=True))
+        else:  # one pass over a batch of 2B (the same result in eval mode, and faster)
+            c1, c2, c3 = self._stem(torch.cat([left, right]))
         c3_l, c3_r = c3[:b], c3[b:]
         corr = F.leaky_relu(correlation(c3_l, c3_r, MAX_CORR_DISP), 0.1)
         c3_1 = self.conv3_1(cat_channels([corr, self.conv_redir(c3_l)]))
@@ -79,6 +84,8 @@ class StereoNet(nn.Module):
         if not width > 0:
             raise ValueError(f"width must be > 0, got {width}")
         self.arch, self.width, self.max_disp = arch, float(width), int(max_disp)
+        # Training only: BatchNorm statistics per view in the encoder's stem (the authors'), set by the trainer.
+        self.per_view_norm = False
 
         def ch(n: int) -> int:
             return max(1, round(n * width))
@@ -113,7 +120,8 @@ class StereoNet(nn.Module):
 
     def forward(self, left: torch.Tensor, right: torch.Tensor) -> StereoOutput:
         check_inputs(left, right, multiple=64)
-        f = self.encoder(*(x.contiguous(memory_format=torch.channels_last) for x in (left, right)))
+        views = (x.contiguous(memory_format=torch.channels_last) for x in (left, right))
+        f = self.encoder(*views, per_view=self.per_view_norm and self.training)
         skips = [f["conv5_1"], f["conv4_1"], f["conv3_1"], f["conv2_l"], f["conv1_l"], left]
         # Features matched by ESNet's FMM at scales 2, 1, 0. The images go in the layout given: 3-channel maps are
         # warped and correlated as planes (NCHW), so NHWC copies of them would only be copied back.
