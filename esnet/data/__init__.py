@@ -25,6 +25,7 @@ from esnet.data.io import (
 from esnet.data.transforms import (
     EvalTransform,
     TrainTransform,
+    authors_color_jitter,
     color_jitter,
     denormalize,
     normalize,
@@ -46,6 +47,7 @@ __all__ = [
     "StereoDataset",
     "TrainTransform",
     "build_dataset",
+    "authors_color_jitter",
     "color_jitter",
     "denormalize",
     "normalize",
