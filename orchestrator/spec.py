@@ -495,6 +495,8 @@ class _DatasetModel(Strict):
     kind: Literal[DATASET_KINDS]
     root: str | None = None
     synthetic: SyntheticSpec | None = None
+    # Default finalpass, on purpose: the authors' lists all read frames_cleanpass (`pass: cleanpass` gives theirs),
+    # but finalpass's blur, defocus and per-view photometric differences are what real cameras add.
     pass_: Literal["finalpass", "cleanpass"] | None = Field(None, alias="pass")
     resolution: Literal["half", "full"] | None = None
 

@@ -41,6 +41,7 @@ PRESET_FIELDS: dict[str, dict] = {
         "crop": [128, 256],
         "mask_loss": 0.5,
         "bn_recalibrate": 100,
+        "view_batchnorm": "joint",  # what the time-to-accuracy runs measured; one pass is faster on a CPU
     },
 }
 

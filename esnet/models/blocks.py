@@ -63,7 +63,8 @@ class IConv(nn.Conv2d):
     A stride-1 transposed convolution equals a convolution with the kernel flipped in space and its in/out axes
     swapped. PyTorch's CPU path does not hand ConvTranspose2d to oneDNN, so this runs as conv2d; the weight is
     stored in conv layout so no copy is made per forward pass, and state-dict hooks translate from and to the
-    ConvTranspose2d layout (cin, cout, 3, 3): checkpoints stay those of the authors' architecture.
+    ConvTranspose2d layout (cin, cout, 3, 3), the tensor shape of the authors' checkpoints (their layer names and
+    conv3_1's input order differ from ours: esnet.models.authors maps them).
     """
 
     def __init__(self, cin: int, cout: int) -> None:
