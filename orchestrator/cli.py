@@ -347,7 +347,7 @@ def synth(kind, out, pairs, seed, size):
             wh = (w, h)
         except ValueError:
             _fail(EXIT_BAD_INPUT, f"--size {size!r}: expected WxH, e.g. 320x96")
-    summary = generate(kind, out, pairs=pairs, seed=seed, size=wh)
+    summary = generate(kind, out, pairs=pairs, seed=seed, size=wh, progress=True)
     click.echo(json.dumps(summary, default=str))
 
 

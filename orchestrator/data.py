@@ -43,7 +43,8 @@ class Datasets:
         def generate(target: Path) -> None:
             from esnet.data.synthetic import generate as synth
 
-            synth(ds.kind, target, pairs=syn.pairs, seed=syn.seed, size=syn.size, test_pairs=syn.test_pairs)
+            synth(ds.kind, target, pairs=syn.pairs, seed=syn.seed, size=syn.size, test_pairs=syn.test_pairs,
+                  progress=True)  # fmt: skip
 
         return self.workspace.ensure_synthetic(synthetic_identity(ds), generate)
 
@@ -86,7 +87,7 @@ def require_ground_truth(spec, datasets: Datasets) -> None:
                 )
 
 
-def scan(dataset, workers: int | None = None) -> tuple[list[str], list[dict]]:
+def scan(dataset, workers: int | None = None, desc: str | None = None) -> tuple[list[str], list[dict]]:
     """Load every sample of `dataset` (threads: the decoders release the GIL). Returns the one-line DataError of
     each bad sample, in index order, and per good sample its disparity range and valid-pixel density."""
     import os
@@ -104,8 +105,16 @@ def scan(dataset, workers: int | None = None) -> tuple[list[str], list[dict]]:
         d = s["disparity"][s["valid"]]
         return {"lo": float(d.min()), "hi": float(d.max()), "density": float(s["valid"].mean())}
 
-    with ThreadPoolExecutor(workers or min(8, os.cpu_count() or 1)) as pool:
-        results = list(pool.map(load, range(len(dataset))))
+    from esnet.progress import Progress
+
+    results = []
+    with (
+        ThreadPoolExecutor(workers or min(8, os.cpu_count() or 1)) as pool,
+        Progress(len(dataset), desc or f"reading {getattr(dataset, 'name', 'data')}", unit="pair") as bar,
+    ):
+        for r in pool.map(load, range(len(dataset))):
+            results.append(r)
+            bar.update()
     return [r for r in results if isinstance(r, str)], [r for r in results if isinstance(r, dict)]
 
 

@@ -48,6 +48,8 @@ class Runtime(Strict):
     val_every: Annotated[int, Field(ge=1)] | None = None
     checkpoint_every: Annotated[int, Field(ge=1)] = 100
     progress: bool = True
+    # Off a terminal (nohup, Slurm, CI logs) the bar becomes one plain line every this many seconds.
+    progress_every: Annotated[float, Field(gt=0)] = 30.0
     threads: Annotated[int, Field(ge=0, le=512)] = 0  # 0 = torch's default
 
 

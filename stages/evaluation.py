@@ -31,43 +31,32 @@ class PairResult:
 PROTOCOLS = ("devkit", "authors")
 
 
-def predictions(
-    model: nn.Module, dataset, device: torch.device, max_pairs: int | None = None, protocol: str = "devkit"
-) -> Iterator[PairResult]:
-    """Predict every pair (the first `max_pairs`) at full size, one at a time. `protocol: authors` brings the views
-    to the network size and the prediction back as the authors' code does (esnet.protocols)."""
-    if protocol == "authors":
-        yield from _authors_predictions(model, dataset, device, max_pairs)
-        return
-    transform = EvalTransform()
-    n = len(dataset) if max_pairs is None else min(max_pairs, len(dataset))
-    for i in range(n):
-        raw = dataset[i]
-        t = transform(raw)
-        left, right = t["left"][None].to(device), t["right"][None].to(device)
-        pred = predict(model, left, right)
-        vis = None if pred.visibility is None else pred.visibility[0, 0].float().cpu().numpy()
-        yield PairResult(raw, pred.disparity[0, 0].float().cpu().numpy(), vis)
-
-
 # A black pixel after ImageNet normalisation: the authors pad KITTI's raw images with black.
 _BLACK = normalize(np.zeros((1, 1, 3), np.uint8))[0, 0].tolist()
 
 
-def _authors_predictions(model: nn.Module, dataset, device: torch.device, max_pairs: int | None):
-    """The authors' geometry (resize for Scene Flow / DrivingStereo, black top/left padding for KITTI); the
-    prediction and ESNet-M's visibility come back at the image's size."""
+def predictions(
+    model: nn.Module, dataset, device: torch.device, max_pairs: int | None = None, protocol: str = "devkit"
+) -> Iterator[PairResult]:
+    """Predict every pair (the first `max_pairs`) at full size, one at a time. `protocol: authors` brings the views
+    to the network size and the prediction (and ESNet-M's visibility) back as the authors' code does
+    (esnet.protocols: resize for Scene Flow / DrivingStereo, black top/left padding for KITTI)."""
     transform = EvalTransform()
     n = len(dataset) if max_pairs is None else min(max_pairs, len(dataset))
     for i in range(n):
         raw = dataset[i]
         t = transform(raw)
         left, right = t["left"][None].to(device), t["right"][None].to(device)
-        geo = authors_geometry(dataset.name, *left.shape[-2:])
-        pred = predict(model, geo.to_network(left, _BLACK), geo.to_network(right, _BLACK))
-        disparity = geo.disparity_back(pred.disparity.float())
-        vis = None if pred.visibility is None else geo.mask_back(pred.visibility.float())[0, 0].cpu().numpy()
-        yield PairResult(raw, disparity[0, 0].cpu().numpy(), vis)
+        if protocol == "authors":
+            geo = authors_geometry(dataset.name, *left.shape[-2:])
+            pred = predict(model, geo.to_network(left, _BLACK), geo.to_network(right, _BLACK))
+            disparity = geo.disparity_back(pred.disparity.float())
+            vis = None if pred.visibility is None else geo.mask_back(pred.visibility.float())
+        else:
+            pred = predict(model, left, right)
+            disparity, vis = pred.disparity, pred.visibility
+        vis = None if vis is None else vis[0, 0].float().cpu().numpy()
+        yield PairResult(raw, disparity[0, 0].float().cpu().numpy(), vis)
 
 
 def sgbm_predictions(dataset, params=None, max_pairs: int | None = None) -> Iterator[PairResult]:

@@ -11,6 +11,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from esnet.losses import UnsupervisedLossConfig, mask_loss, occlusion_from_disparity, supervised_loss, unsupervised_loss
 from esnet.models import build_model, load_model
+from esnet.progress import Progress
 
 from .base import StageContext, StageResult, StageStopped, register
 from .evaluation import predictions, score, sgbm_predictions, visualize_pair
@@ -119,12 +120,17 @@ class Evaluate:
         artifacts: list[Path] = []
 
         def with_pictures(results):
-            for i, r in enumerate(results):
-                if ctx.should_stop():  # nothing to checkpoint: a continued run evaluates again from the first pair
-                    raise StageStopped(f"stage {ctx.name} stopped after {i} pairs")
-                if i < cfg.visualize and ctx.rank == 0:
-                    artifacts.append(visualize_pair(r, folder, i))
-                yield r
+            total = len(dataset) if cfg.max_pairs is None else min(cfg.max_pairs, len(dataset))
+            rt = cfg.runtime
+            with Progress(total, ctx.name, enabled=rt.progress and ctx.rank == 0, every=rt.progress_every,
+                          unit="pair") as bar:  # fmt: skip
+                for i, r in enumerate(results):
+                    if ctx.should_stop():  # nothing to checkpoint: a continued run evaluates again from pair one
+                        raise StageStopped(f"stage {ctx.name} stopped after {i} pairs")
+                    if i < cfg.visualize and ctx.rank == 0:
+                        artifacts.append(visualize_pair(r, folder, i))
+                    bar.update()
+                    yield r
 
         metrics = score(with_pictures(results), protocol=cfg.protocol, kind=dataset.name)
         ctx.log_metrics({f"eval/{k}": v for k, v in metrics.items()}, 0)

@@ -7,17 +7,16 @@ position (stages.batches), so a stage restarted from S replays S+1.. exactly as 
 
 from __future__ import annotations
 
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import torch
 from torch import nn
-from tqdm import tqdm
 
 from esnet.data import TrainTransform
 from esnet.models import build_model, read_checkpoint, save_model
+from esnet.progress import Progress
 
 from .base import StageContext, StageResult, StageStopped
 from .batches import Augmented, Plan, epoch_batches, loader
@@ -138,12 +137,12 @@ def run_training(
         return metrics
 
     started = time.perf_counter()
-    bar = tqdm(
-        total=sum(_round_length(r, data, cfg.batch_size, cfg.drop_last) for r in rounds),
+    bar = Progress(
+        sum(_round_length(r, data, cfg.batch_size, cfg.drop_last) for r in rounds),
+        ctx.name,
         initial=pos.step,
-        disable=not (lead and rt.progress and sys.stderr.isatty()),
-        desc=ctx.name,
-        dynamic_ncols=True,
+        enabled=lead and rt.progress,
+        every=rt.progress_every,
     )
     # One optimiser for all rounds (`carry`, the authors'), or a fresh one per round (`restart`); the LR restarts
     # with each round's rule either way.

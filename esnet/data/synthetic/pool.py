@@ -23,6 +23,7 @@ from esnet.data.synthetic.layouts import (
     _write_manifest,
 )
 from esnet.data.synthetic.pairs import DEFAULT_SIZES, KINDS
+from esnet.progress import Progress
 
 # Worker processes are fresh interpreters started with subprocess, not multiprocessing: fork deadlocks in
 # OpenCV when the parent has used its thread pool, and spawn/forkserver re-import the caller's __main__ (which
@@ -39,15 +40,17 @@ _worker_main()
 """
 
 
-def _claim_and_run(tasks: list[_Task], claims: str) -> None:
+def _claim_and_run(tasks: list[_Task], claims: str, done=None) -> None:
     """Run every task this process manages to claim first (an O_EXCL file per task): dynamic load balancing
-    between processes, without any shared state beyond the claims folder."""
+    between processes, without any shared state beyond the claims folder. `done()` after each task run here."""
     for i, task in enumerate(tasks):
         try:
             os.close(os.open(os.path.join(claims, str(i)), os.O_CREAT | os.O_EXCL | os.O_WRONLY))
         except FileExistsError:
             continue
         _run_task(task)
+        if done is not None:
+            done()
 
 
 def _worker_main() -> None:
@@ -62,7 +65,7 @@ def _worker_main() -> None:
     _claim_and_run(tasks, job["claims"])
 
 
-def _run_parallel(tasks: list[_Task], workers: int) -> None:
+def _run_parallel(tasks: list[_Task], workers: int, bar: Progress) -> None:
     """Run tasks on `workers` processes: this one plus workers - 1 subprocesses."""
     procs = []
     package_parent = str(Path(__file__).resolve().parents[3])
@@ -80,7 +83,8 @@ def _run_parallel(tasks: list[_Task], workers: int) -> None:
             threads = cv2.getNumThreads()
             cv2.setNumThreads(1)
             try:
-                _claim_and_run(tasks, claims)
+                # Claims count as progress: every claimed task is being written by some process.
+                _claim_and_run(tasks, claims, lambda: bar.update(len(os.listdir(claims)) - bar.n))
             finally:
                 cv2.setNumThreads(threads)
             for proc, err in procs:
@@ -104,12 +108,14 @@ def generate(
     size: tuple[int, int] | None = None,
     test_pairs: int | None = None,
     workers: int | None = None,
+    progress: bool = False,
 ) -> dict:
     """Write a synthetic dataset of `kind` (sceneflow, drivingstereo, kitti2015) under `root`.
 
     pairs: training pairs; test_pairs: test pairs (default max(2, pairs // 10)); size: (W, H) px, default
     the real dataset's (DEFAULT_SIZES); workers: processes (default: one per available core for large
-    jobs, 1 = in this process). Regenerating over an earlier synthetic run (root holds synthetic.json)
+    jobs, 1 = in this process); progress: a bar or progress lines on stderr (esnet.progress). Regenerating
+    over an earlier synthetic run (root holds synthetic.json)
     replaces its folders; other existing data under those folder names raises FileExistsError.
     Returns {kind, root, pairs, test_pairs, size, seconds, files}.
     """
@@ -143,11 +149,13 @@ def generate(
     if workers is None:
         cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
         workers = min(cores, len(tasks)) if len(tasks) * W * H > 20 * 256 * 256 else 1
-    if workers > 1 and sys.executable:  # no interpreter to start (embedded Python): run serially
-        _run_parallel(tasks, workers)
-    else:
-        for task in tasks:
-            _run_task(task)
+    with Progress(len(tasks), f"generating {kind} world", enabled=progress, unit="task") as bar:
+        if workers > 1 and sys.executable:  # no interpreter to start (embedded Python): run serially
+            _run_parallel(tasks, workers, bar)
+        else:
+            for task in tasks:
+                _run_task(task)
+                bar.update()
     _write_manifest(root, manifest, complete=True)
     return {
         "kind": kind,
