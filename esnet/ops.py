@@ -8,11 +8,16 @@ matching right pixel is ``(x - d, y)``; disparities are in pixels of the tensor 
 - ``local_correlation``: two-sided cost volume, ``d = -radius .. radius`` (ESNet's FMM).
 - ``warp``: bilinear backward warping by a disparity (FMM, photometric loss).
 - ``deform_conv2d`` / ``DeformConv2d`` / ``disparity_offsets``: deformable convolution (ESNet-M's Mask-FMM).
+- ``export_mode``: a context in which every op above that runs a custom autograd function or a data-dependent
+  gather takes a traceable pure-torch path instead (ONNX export, ``esnet.export``); equal to the fast path up to
+  float rounding (tests/test_export.py checks each pair).
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
+from collections.abc import Iterator
 
 import torch
 import torch.nn.functional as F
@@ -28,6 +33,8 @@ __all__ = [
     "DeformConv2d",
     "disparity_offsets",
     "disparity_deform_conv2d",
+    "export_mode",
+    "exporting",
 ]
 
 PADDING_MODES = ("border", "zeros")
@@ -35,6 +42,26 @@ PADDING_MODES = ("border", "zeros")
 # local_correlation uses a banded matmul from this many channels on; below it, per-channel plane products
 # (measured on this machine's CPU: the matmul wins 1.5-2x fwd+bwd at C >= 16, loses 2-3x at C = 3).
 _LOCAL_MATMUL_MIN_CHANNELS = 16
+
+_EXPORTING = False
+
+
+@contextlib.contextmanager
+def export_mode() -> Iterator[None]:
+    """Within this context the ops (and ``esnet.models``' channel concat) take their traceable pure-torch paths:
+    plain slices, products, means and gathers that ``torch.onnx.export`` records, in place of the custom autograd
+    functions and strided views of the fast paths. Slower; for export only. Not thread-local."""
+    global _EXPORTING
+    previous, _EXPORTING = _EXPORTING, True
+    try:
+        yield
+    finally:
+        _EXPORTING = previous
+
+
+def exporting() -> bool:
+    """True inside ``export_mode``."""
+    return _EXPORTING
 
 
 def _check_feature_pair(left: Tensor, right: Tensor, name: str) -> None:
@@ -92,6 +119,8 @@ def correlation(left: Tensor, right: Tensor, max_disp: int = 40) -> Tensor:
     """
     _check_feature_pair(left, right, "correlation")
     _check_count(max_disp, "max_disp", minimum=1)
+    if _EXPORTING:
+        return _shifted_correlation(left, right, 0, max_disp - 1)
     W = left.shape[-1]
     # Displacements of W or more never reach inside the image: their channels are all zero.
     d_eff = min(max_disp, W)
@@ -99,6 +128,17 @@ def correlation(left: Tensor, right: Tensor, max_disp: int = 40) -> Tensor:
     if d_eff < max_disp:
         out = F.pad(out, (0, 0, 0, 0, 0, max_disp - d_eff))
     return out
+
+
+def _shifted_correlation(left: Tensor, right: Tensor, lo: int, hi: int) -> Tensor:
+    """Export path of ``correlation`` / ``local_correlation``: channel ``d - lo`` for ``d = lo .. hi`` is
+    ``mean_c left(x) * right(x - d)``, with ``right`` zero-extended so that partners outside the row read 0."""
+    W = left.shape[-1]
+    pad_l, pad_r = max(hi, 0), max(-lo, 0)
+    rp = F.pad(right, (pad_l, pad_r))
+    # right(x - d) = rp(x - d + pad_l): columns pad_l - d .. pad_l - d + W - 1 of the padded map.
+    planes = [(left * rp[..., pad_l - d : pad_l - d + W]).mean(1, keepdim=True) for d in range(lo, hi + 1)]
+    return torch.cat(planes, 1)
 
 
 def _band_correlation(left: Tensor, right: Tensor, D: int, Wb: int | None = None) -> Tensor:
@@ -457,6 +497,8 @@ def local_correlation(left: Tensor, right: Tensor, radius: int = 2) -> Tensor:
     _check_count(radius, "radius", minimum=0)
     if radius == 0:
         return (left * right).mean(1, keepdim=True)
+    if _EXPORTING:
+        return _shifted_correlation(left, right, -radius, radius)
     C, W = left.shape[1], left.shape[-1]
     if C < _LOCAL_MATMUL_MIN_CHANNELS:
         return _local_planes(left, right, radius)
@@ -575,6 +617,27 @@ def _sample_rows(x: Tensor, px: Tensor, padding: str) -> Tensor:
     return out.view(B, H, Wo, C).permute(0, 3, 1, 2)
 
 
+def _gather_rows(x: Tensor, px: Tensor, padding: str) -> Tensor:
+    """Export path of the row samplers: ``x`` ``(B, C, H, Wx)`` linearly sampled at columns ``px`` ``(B, H, Wo)`` of
+    the same rows, by two ``gather``s along the row and a blend (ONNX GatherElements); any layout in, NCHW out."""
+    B, C, H, Wx = x.shape
+    Wo = px.shape[-1]
+    if padding == "border":
+        px = px.clamp(0, Wx - 1)
+    x0 = px.floor()
+    a = (px - x0).to(x.dtype).unsqueeze(1)
+    i0 = x0.long()
+
+    def tap(i: Tensor) -> Tensor:
+        v = x.gather(3, i.clamp(0, Wx - 1).unsqueeze(1).expand(B, C, H, Wo))
+        if padding == "zeros":  # taps off the row read zero
+            v = v * ((i >= 0) & (i < Wx)).unsqueeze(1).to(x.dtype)
+        return v
+
+    v0, v1 = tap(i0), tap(i0 + 1)
+    return v0 + a * (v1 - v0)
+
+
 def _pixel_grid(B: int, H: int, W: int, like: Tensor) -> tuple[Tensor, Tensor]:
     ys = torch.arange(H, device=like.device, dtype=like.dtype).view(1, H, 1).expand(B, H, W)
     xs = torch.arange(W, device=like.device, dtype=like.dtype).view(1, 1, W).expand(B, H, W)
@@ -610,6 +673,8 @@ def warp(x: Tensor, disparity: Tensor, padding: str = "border") -> Tensor:
         )
     xs, ys = _pixel_grid(B, H, W, disparity)
     px = xs - disparity[:, 0]
+    if _EXPORTING:
+        return _gather_rows(x, px, padding)
     return _sample_rows(x, px, padding) if _rows_path(x) else _layout_of(x, _sample(x, px, ys, padding))
 
 
@@ -703,6 +768,8 @@ def disparity_deform_conv2d(x: Tensor, disparity: Tensor, weight: Tensor) -> Ten
     q = F.conv2d(x, weight, padding=(r, 2 * r))  # columns -r .. W - 1 + r of the zero-padded convolution
     xs, ys = _pixel_grid(B, H, W, disparity)
     px = xs - disparity[:, 0] + r
+    if _EXPORTING:
+        return _gather_rows(q, px, "zeros")
     return _sample_rows(q, px, "zeros") if _rows_path(q) else _layout_of(x, _sample(q, px, ys, "zeros"))
 
 

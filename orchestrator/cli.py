@@ -76,6 +76,20 @@ set_option = click.option(
 seed_option = click.option(
     "--seed", "seeds", multiple=True, type=int, help="Run with this seed instead of the file's (repeatable)."
 )
+device_option = click.option(
+    "--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True,
+    help="Where the network runs (auto: CUDA when available, else the CPU).",
+)  # fmt: skip
+
+
+def _check_device(device: str) -> None:
+    """Exit 2 with one line when CUDA is asked for on a machine without one."""
+    from .evaluate import resolve_device
+
+    try:
+        resolve_device(device)
+    except ValueError as exc:
+        _fail(EXIT_BAD_INPUT, str(exc))
 
 
 def _load(paths, overrides, seeds):
@@ -251,12 +265,19 @@ def compare(pipelines, workspace, metrics, fmt, baseline):
               help="authors: the authors' code's EPE range, resizing, padding and batch averaging "
                    "(sceneflow, drivingstereo, kitti2015; docs/protocols.md).")  # fmt: skip
 @click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path), help="Write metrics and pairs.")
-@click.option("--save-predictions", type=click.Path(file_okay=False, path_type=Path), help="One PFM per pair.")
+@click.option("--save-predictions", type=click.Path(file_okay=False, path_type=Path),
+              help="One file per pair, in --format.")  # fmt: skip
+@click.option("--format", "prediction_format", type=click.Choice(["pfm", "kitti"]), default="pfm", show_default=True,
+              help="--save-predictions as float32 PFM (DIR/<id>.pfm), or kitti: the KITTI submission layout "
+                   "DIR/disp_0/NNNNNN_10.png, uint16 disparity x 256 (other data: named by pair index).")  # fmt: skip
 @click.option("--visualize", type=click.Path(file_okay=False, path_type=Path),
               help="One PNG per pair: prediction, truth, error; esnet_m's learned vs true occlusion.")  # fmt: skip
 @click.option("--max-pairs", type=click.IntRange(1), default=None)
+@device_option
 @handles_errors
-def evaluate(checkpoint, method, data, protocol, json_out, save_predictions, visualize, max_pairs):
+def evaluate(
+    checkpoint, method, data, protocol, json_out, save_predictions, prediction_format, visualize, max_pairs, device
+):
     """Score a checkpoint (or, with --method sgbm, OpenCV's StereoSGBM) on a dataset with the KITTI devkit metrics
     (pooled over pairs), or with --protocol authors as the authors' code scores it."""
     from .evaluate import evaluate_checkpoint
@@ -265,7 +286,11 @@ def evaluate(checkpoint, method, data, protocol, json_out, save_predictions, vis
         _fail(EXIT_BAD_INPUT, "--checkpoint PATH is needed to score a network (or give --method sgbm)")
     if method == "sgbm" and checkpoint is not None:
         _fail(EXIT_BAD_INPUT, "--method sgbm runs OpenCV's StereoSGBM, which takes no --checkpoint (remove it)")
-    report = evaluate_checkpoint(checkpoint, data, save_predictions, max_pairs, visualize, method, protocol)
+    if method == "network":
+        _check_device(device)
+    report = evaluate_checkpoint(
+        checkpoint, data, save_predictions, max_pairs, visualize, method, protocol, device, prediction_format
+    )
     for k, v in report["metrics"].items():
         click.echo(f"{k:>24}  {v:.4f}")
     if json_out:
@@ -278,13 +303,48 @@ def evaluate(checkpoint, method, data, protocol, json_out, save_predictions, vis
 @click.argument("right", type=click.Path(dir_okay=False, path_type=Path))
 @click.option("--out", required=True, type=click.Path(dir_okay=False, path_type=Path),
               help=".pfm (float32) or .png (uint16, disparity x 256, KITTI's encoding).")  # fmt: skip
+@device_option
 @handles_errors
-def predict(checkpoint, left, right, out):
+def predict(checkpoint, left, right, out, device):
     """Predict the disparity of one stereo pair (any size)."""
     from .evaluate import predict_pair
 
-    d = predict_pair(checkpoint, left, right, out)
+    _check_device(device)
+    d = predict_pair(checkpoint, left, right, out, device)
     click.echo(f"{out}: {d.shape[1]}x{d.shape[0]}, disparity {d.min():.2f}..{d.max():.2f} px")
+
+
+@main.command(name="export")
+@click.option("--checkpoint", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="A model checkpoint of ours (a stage's final.pt, or import-weights' output).")  # fmt: skip
+@click.option("--out", required=True, type=click.Path(dir_okay=False, path_type=Path), help="The .onnx file to write.")
+@click.option("--size", default="384x1280", show_default=True, metavar="HxW",
+              help="Input size of the graph, multiples of 64 (pad and crop around it, as `predict` does).")  # fmt: skip
+@click.option("--tolerance", type=click.FloatRange(0), default=0.01, show_default=True,
+              help="Largest |onnxruntime - PyTorch| difference (px) accepted; beyond it, no file.")  # fmt: skip
+@handles_errors
+def export_cmd(checkpoint, out, size, tolerance):
+    """Export a trained network to ONNX: inputs `left`, `right` (1, 3, H, W), ImageNet-normalised; output
+    `disparity` (1, 1, H, W), full-resolution pixels. onnxruntime runs the file on random and on rendered stereo
+    inputs before it is written (atomically), and the largest difference from PyTorch is printed."""
+    from esnet.export import ExportError, export_onnx, missing_dependencies, parse_size
+
+    missing = missing_dependencies()
+    if missing:
+        _fail(EXIT_BAD_INPUT, missing)
+    from esnet.models import load_model
+
+    try:
+        hw = parse_size(size)
+        model = load_model(checkpoint)
+        parity = export_onnx(model, out, hw, tolerance)
+    except ExportError as exc:
+        _fail(EXIT_BAD_INPUT, str(exc))
+    click.echo(
+        f"{out}: {model.arch} width {model.width:g}, input {hw[0]}x{hw[1]}, max |onnxruntime - pytorch| "
+        f"{parity.max_abs_diff:.6f} px (random {parity.random:.6f}, rendered {parity.rendered:.6f}; "
+        f"tolerance {tolerance:g})"
+    )
 
 
 @main.command()

@@ -29,6 +29,39 @@ def parse_data(text: str) -> tuple[str, Path, str | None]:
     return kind, Path(root), split
 
 
+DEVICES = ("auto", "cpu", "cuda")
+PREDICTION_FORMATS = ("pfm", "kitti")
+
+
+def resolve_device(name: str) -> torch.device:
+    """`auto` (CUDA when available, else the CPU), `cpu` or `cuda`; ValueError (one line) for CUDA without one."""
+    if name not in DEVICES:
+        raise ValueError(f"--device {name!r}: expected one of {', '.join(DEVICES)}")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda: no CUDA device is available here (use --device cpu or auto)")
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def kitti_submission_path(root: Path, sample_id: str, index: int, kind: str) -> Path:
+    """`root/disp_0/NNNNNN_10.png`: the KITTI sample's own name for kitti2015 data, else the pair's index."""
+    name = Path(sample_id).name if kind == "kitti2015" else f"{index:06d}_10"
+    return root / "disp_0" / f"{name}.png"
+
+
+def save_prediction(root: Path, sample_id: str, index: int, kind: str, disparity: np.ndarray, fmt: str) -> Path:
+    """One prediction as `fmt`: `pfm` (float32, `root/<id>.pfm`) or `kitti` (the submission layout, uint16
+    round(d x 256) clipped to 1..65535, 0 = no prediction where d <= 0)."""
+    if fmt == "kitti":
+        path = kitti_submission_path(root, sample_id, index, kind)
+        write_disparity_png(path, np.clip(np.nan_to_num(disparity, nan=0.0), 0.0, None), scale=256.0)
+        return path
+    path = root / f"{sample_id}.pfm"
+    write_pfm(path, disparity.astype(np.float32))
+    return path
+
+
 def evaluate_checkpoint(
     checkpoint: Path | None,
     data: str,
@@ -37,10 +70,16 @@ def evaluate_checkpoint(
     visualize: Path | None = None,
     method: str = "network",
     protocol: str = "devkit",
+    device: str = "cpu",
+    prediction_format: str = "pfm",
 ) -> dict:
     """Devkit metrics of `checkpoint` on `data`, or (method `sgbm`, no checkpoint) of OpenCV's StereoSGBM with
     esnet.classical's reference parameters; `protocol: authors` scores as the authors' code does (per pair: the
-    pair as a batch of one)."""
+    pair as a batch of one). The network runs on `device` (`auto`, `cpu`, `cuda`); `--save-predictions` files
+    are `prediction_format` (`pfm`, or `kitti`: the submission layout `disp_0/NNNNNN_10.png`)."""
+    if prediction_format not in PREDICTION_FORMATS:
+        raise ValueError(f"--format {prediction_format!r}: expected one of {', '.join(PREDICTION_FORMATS)}")
+    dev = resolve_device(device)
     kind, root, split = parse_data(data)
     if protocol == "authors" and kind not in AUTHORS_KINDS:
         raise DataError(f"--protocol authors is defined for {', '.join(AUTHORS_KINDS)} only, not {kind}")
@@ -49,7 +88,7 @@ def evaluate_checkpoint(
         produced = sgbm_predictions(dataset, None, max_pairs)
     else:
         retain_freed_memory()
-        produced = predictions(load_model(checkpoint), dataset, torch.device("cpu"), max_pairs, protocol)
+        produced = predictions(load_model(checkpoint, map_location=dev), dataset, dev, max_pairs, protocol)
     pairs, results = [], []
     for i, r in enumerate(produced):
         results.append(r)
@@ -66,20 +105,21 @@ def evaluate_checkpoint(
             entry.update(m.compute())
         pairs.append(entry)
         if save_predictions is not None:
-            write_pfm(save_predictions / f"{r.sample['id']}.pfm", r.disparity.astype(np.float32))
+            save_prediction(save_predictions, r.sample["id"], i, kind, r.disparity, prediction_format)
     metrics = score(results, protocol=protocol, kind=kind)
     shown = None if checkpoint is None else str(checkpoint)
     report = {"checkpoint": shown, "method": method, "data": data, "metrics": metrics, "pairs": pairs}
     return report if protocol == "devkit" else {**report, "protocol": protocol}
 
 
-def predict_pair(checkpoint: Path, left: Path, right: Path, out: Path) -> np.ndarray:
+def predict_pair(checkpoint: Path, left: Path, right: Path, out: Path, device: str = "cpu") -> np.ndarray:
+    dev = resolve_device(device)
     retain_freed_memory()
-    model = load_model(checkpoint)
+    model = load_model(checkpoint, map_location=dev)
     lt, rt = (torch.from_numpy(normalize(read_image(p))).permute(2, 0, 1)[None] for p in (left, right))
     if lt.shape != rt.shape:
         raise DataError(f"{left} is {tuple(lt.shape[-2:])} but {right} is {tuple(rt.shape[-2:])}: sizes must match")
-    d = predict(model, lt.float(), rt.float()).disparity[0, 0].numpy()
+    d = predict(model, lt.float().to(dev), rt.float().to(dev)).disparity[0, 0].float().cpu().numpy()
     if out.suffix.lower() == ".png":
         write_disparity_png(out, d)
     else:

@@ -8,6 +8,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from esnet.ops import exporting
+
 
 def conv(cin: int, cout: int, kernel: int, stride: int = 1) -> nn.Sequential:
     """Conv2d with bias + LeakyReLU(0.1), no BatchNorm (used only for conv1)."""
@@ -105,6 +107,9 @@ def cat_channels(tensors: list[torch.Tensor]) -> torch.Tensor:
     buffer: 49 vs 10 ms for ESNet's 103-channel concat at 288x480 on this machine. The backward hands each input
     its slice of the gradient (autograd through the slice copies would clone the whole buffer per input).
     """
+    if exporting():  # a traceable concat for ONNX export (esnet.ops.export_mode)
+        dtype = functools.reduce(torch.promote_types, (t.dtype for t in tensors))
+        return torch.cat([t.to(dtype) for t in tensors], 1)
     return _CatChannels.apply(*tensors)
 
 
