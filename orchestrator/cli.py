@@ -351,16 +351,28 @@ def export_cmd(checkpoint, out, size, tolerance):
 @workspace_option
 @handles_errors
 def sync(workspace):
-    """Replay tracking operations spooled while MLflow was unreachable."""
-    from .store import workspace_path
-    from .tracking import Tracker
+    """Replay tracking operations spooled while MLflow was unreachable.
 
-    tracker = Tracker(workspace_path(workspace))
+    Exit status 1 while operations stay spooled (MLflow still unreachable: run it again later), 2 when the
+    workspace's SQLite store is damaged (the message says how to recover).
+    """
+    from .store import workspace_path
+    from .tracking import Tracker, store_damage
+
+    root = workspace_path(workspace)
+    damage = store_damage(root)
+    if damage:
+        _fail(EXIT_BAD_INPUT, damage)
+    tracker = Tracker(root)
     try:
         report = tracker.sync()
     finally:
         tracker.close()
     click.echo(f"synced: {report}")
+    if report.remaining:
+        why = f" ({report.error})" if report.error else ""
+        _fail(EXIT_FAILED, f"{report.remaining} tracking operations still spooled in {tracker.spool_dir}{why}; "
+                           "run `orchestrate sync` again once MLflow answers")  # fmt: skip
 
 
 @main.command()
@@ -376,6 +388,10 @@ def ui(workspace, host, port):
     root = workspace_path(workspace)
     uri = tracking_uri(root)
     if uri.startswith("sqlite"):
+        from .tracking import store_damage
+
+        if damage := store_damage(root):  # a truncated mlflow.db: one line and the recovery, not a traceback
+            _fail(EXIT_BAD_INPUT, damage)
         ensure_store(root)
     cmd = ["mlflow", "ui", "--backend-store-uri", uri, "--host", host, "--port", str(port)]
     if uri.startswith("sqlite"):

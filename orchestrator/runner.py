@@ -27,7 +27,7 @@ from . import __version__
 from .context import StopFlag, warn
 from .data import Datasets, require_ground_truth
 from .graph import stage_keys, topological_order
-from .spec import PipelineSpec
+from .spec import PipelineSpec, StageSpec
 from .store import LockHeld, StageDir, Workspace, read_json, sha256_file
 
 DONE, REUSE, RESUME, RUN, UNKNOWN = "done", "reuse", "resume", "run", "unknown"
@@ -160,6 +160,8 @@ class Runner:
                 recorded = None
             # A process killed between creating the parent run and recording it left that run RUNNING: adopt it.
             resume_parent = recorded or self._orphan_parent(spec, previous.get("parent_run_id"))
+            from .tracking import source_tags  # the tracker imported MLflow already
+
             parent = self.tracker.start_pipeline_run(
                 spec.experiment,
                 f"{spec.name}-seed{spec.seed}",
@@ -170,6 +172,7 @@ class Runner:
                     "seed": str(spec.seed),
                     "pipeline_file": str(spec.path),
                     WORKSPACE_TAG: ws.identity(),
+                    **(source_tags(spec.path) if resume_parent is None else {}),  # git commit, source, user
                 },  # fmt: skip
                 params=_flatten("", {k: v for k, v in spec.resolved.items() if k != "stages"}, {}),
                 resume_run_id=resume_parent,
@@ -254,10 +257,10 @@ class Runner:
                 return {"key": p.key, "state": RUN, "run_id": done["run_id"], "metrics": done.get("metrics", {}),
                         "spent_s": float(done.get("seconds", 0.0)), "saved_s": 0.0, "kind": p.kind}  # fmt: skip
             if done is not None:
-                return self._reuse(spec, p, done, parent, counter)
+                return self._reuse(spec, p, done, parent, counter, datasets)
             return self._execute(spec, st, p, sd, datasets, parent, record, counter)
 
-    def _reuse(self, spec, p: StagePlan, done: dict, parent: str, counter: str) -> dict:
+    def _reuse(self, spec, p: StagePlan, done: dict, parent: str, counter: str, datasets: Datasets) -> dict:
         self.out(f"{counter} {p.name}: reused (key {p.key}, from {done.get('pipeline')}:{done.get('stage')})")
         run_id = self.tracker.start_stage_run(
             parent, spec.experiment, p.name,
@@ -267,6 +270,7 @@ class Runner:
             params={},
             resume_run_id=self._stage_run(parent, spec, p, reused=True),  # one made before a kill: no second one
         )  # fmt: skip
+        self.tracker.log_inputs(run_id, _dataset_inputs(spec, spec.stages[p.name], self.workspace, datasets))
         if done.get("metrics"):
             self.tracker.log_metrics(run_id, done["metrics"], 0)
         self.tracker.end_run(run_id, "FINISHED")
@@ -289,6 +293,7 @@ class Runner:
             resume_run_id=info.get("run_id") or self._stage_run(parent, spec, p),
         )  # fmt: skip
         sd.write_run_info({"run_id": run_id, "pipeline": spec.name, "stage": p.name})
+        self.tracker.log_inputs(run_id, _dataset_inputs(spec, st, self.workspace, datasets))
         self.out(f"{counter} {p.name}: {'resuming' if resuming else 'running'} {p.kind} (key {p.key})")
         from .context import OrchestratorContext
 
@@ -298,6 +303,7 @@ class Runner:
         )  # fmt: skip
         kind = get_kind(st.kind)
         started = time.perf_counter()
+        sampler = self.tracker.system_metrics(run_id) if st.config.runtime.system_metrics else None
         try:
             if self.nproc > 1 and kind.trains:
                 result = self._distributed(spec, p, run_id)
@@ -311,6 +317,9 @@ class Runner:
             where = f"stage {p.name} ({p.kind}) failed: {type(exc).__name__}: {exc}"
             hint = f"fix it, then `{self.continue_hint()}` continues from the last checkpoint"
             raise StageFailed(f"{where}; {hint}") from exc
+        finally:
+            if sampler is not None:
+                sampler.stop()
         wall = time.perf_counter() - started
         for art in result.artifacts:
             self.tracker.log_artifact(run_id, art, "visualizations")
@@ -324,6 +333,8 @@ class Runner:
         }  # fmt: skip
         if sha:
             self.tracker.set_tags(run_id, {"checkpoint_path": str(result.checkpoint), "checkpoint_sha256": sha})
+            if spec.tracking.log_models:  # uploaded from the stage folder (final.pt stays there for a replay)
+                self.tracker.log_artifact(run_id, result.checkpoint, "checkpoints")
         self.tracker.log_metrics(run_id, {f"final/{k}": v for k, v in result.metrics.items()}, 0)
         self.tracker.flush()  # a kill after the record must not lose them: the stage is not executed again
         sd.write_record(done)  # the stage is done from here on
@@ -378,6 +389,35 @@ class Runner:
         res = json.loads(result_path.read_text())
         result_path.unlink()
         return StageResult(Path(res["checkpoint"]) if res["checkpoint"] else None, res["metrics"], res["seconds"])
+
+
+_CONTEXT = {"data": "training", "val": "validation"}  # MLflow's mlflow.data.context values
+
+
+def _dataset_inputs(spec: PipelineSpec, st: StageSpec, workspace: Workspace, datasets: Datasets) -> list[dict]:
+    """The stage's datasets as MLflow inputs: `name:split`, the fingerprint of its stage key as digest, the root
+    (a synthetic world's folder in the workspace) as source. Tracking must not fail a stage: [] on any error."""
+    out = []
+    try:
+        for field_name in ("data", "val"):
+            ref = getattr(st.config, field_name, None)
+            if ref is None:
+                continue
+            ds = spec.datasets[ref.dataset]
+            split = ds.split(ref.split)
+            identity = datasets.identity(ds, split)
+            root = workspace.synthetic_root(identity) if ds.synthetic is not None else ds.root
+            context = "evaluation" if not st.trains and field_name == "data" else _CONTEXT[field_name]
+            out.append({
+                "name": f"{ds.name}:{split}", "digest": identity, "source": str(root), "context": context,
+                "profile": {"kind": ds.kind, "split": split, "options": dict(ds.options),
+                            "synthetic": ds.synthetic is not None},
+                "tags": {"split": split, "kind": ds.kind},
+            })  # fmt: skip
+    except Exception as exc:  # noqa: BLE001
+        warn(f"stage {st.name}: its datasets are not recorded as MLflow inputs ({exc})")
+        return []
+    return out
 
 
 def _final_metrics(spec: PipelineSpec, record: dict) -> dict[str, float]:

@@ -49,7 +49,8 @@ SYNTHETIC_KINDS = ("sceneflow", "drivingstereo", "kitti2015")
 # Splits known to lack ground truth; a `pairs` folder has it only with a disparity/ folder (checked on the data).
 NO_GROUND_TRUTH = {("kitti2015", "test")}
 SCHEDULE_TAGS = {"sceneflow": "SF", "drivingstereo": "DS", "kitti2015": "K", "middlebury2014": "MB", "pairs": "P"}
-TOP_KEYS = ("name", "experiment", "seed", "schedule", "model", "runtime", "datasets", "stages", "extends")
+TOP_KEYS = ("name", "experiment", "seed", "schedule", "model", "runtime", "tracking", "datasets", "stages", "extends")
+DEFAULT_EXPERIMENT = "esnet"  # when neither the pipeline nor $MLFLOW_EXPERIMENT_NAME names one
 STAGE_KEYS = ("kind", "from")
 # Top-level keys starting with `x-` are ignored (as in compose files), so `x-defaults: &d {...}` can hold anchors.
 EXTENSION_PREFIX = "x-"
@@ -501,13 +502,20 @@ class _DatasetModel(Strict):
     resolution: Literal["half", "full"] | None = None
 
 
+class TrackingConfig(Strict):
+    """What the pipeline's MLflow runs carry beyond metrics; never part of a stage key."""
+
+    log_models: bool = False  # upload each training stage's final checkpoint as an artifact (remote servers)
+
+
 class _PipelineModel(Strict):
     name: str
-    experiment: str = "esnet"
+    experiment: str | None = None  # default: $MLFLOW_EXPERIMENT_NAME, else DEFAULT_EXPERIMENT
     seed: Annotated[int, Field(ge=0, le=MAX_SEED)] = 0
     schedule: str | None = None
     model: ModelConfig = ModelConfig()
     runtime: Runtime = Runtime()
+    tracking: TrackingConfig = TrackingConfig()
     datasets: dict[str, _DatasetModel] = {}
     stages: dict[str, Any]
 
@@ -588,8 +596,8 @@ def _keys_at(tree: _Node, path: tuple) -> list[str] | None:
     head, rest = path[0], path[1:]
     if head in ("datasets", "stages") and not rest:
         return None
-    if head in ("model", "runtime"):
-        model = _model_at(ModelConfig if head == "model" else Runtime, rest)
+    if head in ("model", "runtime", "tracking"):
+        model = _model_at({"model": ModelConfig, "runtime": Runtime, "tracking": TrackingConfig}[head], rest)
     elif head == "datasets":
         model = _model_at(_DatasetModel, rest[1:])
     elif head == "stages":
@@ -782,6 +790,7 @@ class PipelineSpec:
     stages: dict[str, StageSpec]
     resolved: dict[str, Any] = field(repr=False)
     seed_at: Location = field(repr=False, compare=False, default=Location("<pipeline>", 1, 1))
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
 
     @property
     def model_label(self) -> str:
@@ -810,10 +819,10 @@ def load_pipeline(
     for key in [k for k in tree.value if k.startswith(EXTENSION_PREFIX)]:
         del tree.value[key]  # anchor holders: their aliases are already expanded where used
     _interpolate_tree(tree, env)
-    return _validate(tree, Path(shown), shown)
+    return _validate(tree, Path(shown), shown, env)
 
 
-def _validate(tree: _Node, path: Path, shown: str) -> PipelineSpec:
+def _validate(tree: _Node, path: Path, shown: str, env: Mapping[str, str] | None = None) -> PipelineSpec:
     doc = _plain(tree)
     top_at = Location(shown, 1, 1)
     for key, required in (("name", "`name: my_pipeline`"), ("stages", "`stages:` with at least one stage")):
@@ -826,6 +835,12 @@ def _validate(tree: _Node, path: Path, shown: str) -> PipelineSpec:
         top = _PipelineModel.model_validate(doc)
     except ValidationError as exc:
         raise _pydantic_error(exc, tree, ()) from None
+    experiment = top.experiment
+    if experiment is None:  # as MLflow does: $MLFLOW_EXPERIMENT_NAME where the pipeline names none
+        named = str((env or {}).get("MLFLOW_EXPERIMENT_NAME") or "").strip()
+        experiment = named if named and named.isprintable() and len(named) <= 200 else DEFAULT_EXPERIMENT
+        if named:
+            doc["experiment"] = experiment  # the resolved document reloads to the same spec anywhere
     name_node = tree.value["name"]
     _check_name(top.name, "pipeline name", name_node.at)
     if not top.stages:
@@ -849,7 +864,7 @@ def _validate(tree: _Node, path: Path, shown: str) -> PipelineSpec:
     return PipelineSpec(
         path=path,
         name=top.name,
-        experiment=top.experiment,
+        experiment=experiment,
         seed=top.seed,
         schedule=top.schedule or schedule_label(stages, datasets, order),
         model=top.model,
@@ -858,6 +873,7 @@ def _validate(tree: _Node, path: Path, shown: str) -> PipelineSpec:
         stages=stages,
         resolved=doc,
         seed_at=seed_node.at if seed_node is not None else top_at,
+        tracking=top.tracking,
     )
 
 

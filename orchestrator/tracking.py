@@ -44,6 +44,15 @@ PLACEHOLDER_PREFIX = "local-"
 LOCAL_ID_TAG = "orchestrator.local_id"  # on every run we create, so a replay can find a run whose create reply was lost
 PARENT_TAG = "mlflow.parentRunId"
 END_STATUSES = ("FINISHED", "FAILED", "KILLED")
+# MLflow 3's UI opens an experiment by this tag: training runs, not GenAI traces (set on experiments we create or use).
+EXPERIMENT_KIND_TAG = "mlflow.experimentKind"
+EXPERIMENT_KIND = "custom_model_development"
+DATASET_CONTEXT_TAG = "mlflow.data.context"  # MLflow's input tag for a dataset's role: training, validation, ...
+# MLflow's HTTP settings we give short defaults; a value the user exported is kept.
+HTTP_DEFAULTS = ("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "MLFLOW_HTTP_REQUEST_TIMEOUT", "MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR",
+                 "MLFLOW_HTTP_REQUEST_BACKOFF_JITTER")  # fmt: skip
+# What SQLite says about a damaged file (a truncated or overwritten mlflow.db); "database is locked" is not damage.
+_DAMAGE_TEXT = ("database disk image is malformed", "file is not a database", "file is encrypted or is not a database")
 
 # MLflow's request limits (mlflow.utils.validation); repeated here so importing this module stays cheap.
 MAX_METRICS_PER_BATCH = 1000
@@ -80,6 +89,18 @@ def tracking_uri(workspace: Path) -> str:
 def artifact_root(workspace: Path) -> Path:
     """Where artifacts of a local store live: ``<workspace>/mlartifacts``."""
     return (Path(workspace) / "mlartifacts").resolve()
+
+
+_env_set_by_us: dict[str, str] = {}  # MLFLOW_HTTP_REQUEST_* values this process wrote (not the user's)
+
+
+def _env_default(name: str, value: str) -> None:
+    """Set an environment variable unless the user set it (a value we wrote earlier may be replaced)."""
+    current = os.environ.get(name)
+    if current is not None and _env_set_by_us.get(name) != current:
+        return
+    os.environ[name] = value
+    _env_set_by_us[name] = value
 
 
 def _is_http(uri: str) -> bool:
@@ -137,6 +158,76 @@ def ensure_store(workspace: Path, uri: str | None = None) -> str:
             store.engine.dispose()
         _ready_stores.add(uri)
     return uri
+
+
+def is_store_damage(exc: BaseException) -> bool:
+    """True when ``exc`` (or what it wraps) says the SQLite file itself is damaged."""
+    seen = 0
+    while exc is not None and seen < 8:
+        if any(text in str(exc).lower() for text in _DAMAGE_TEXT):
+            return True
+        exc, seen = exc.__cause__ or exc.__context__, seen + 1
+    return False
+
+
+def damaged_store_message(db: Path, detail: str) -> str:
+    """One line: which file, what SQLite says, and the recovery (README, "MLflow": a damaged store)."""
+    return (
+        f"MLflow store {db} is damaged ({detail}): move it aside (`mv {db} {db}.damaged`), then `orchestrate sync` "
+        "creates a fresh store and replays the spooled tracking; runs logged before stay in the moved file"
+    )
+
+
+def store_damage(workspace: Path, uri: str | None = None) -> str | None:
+    """For a SQLite store whose file exists: the one-line message of :func:`damaged_store_message` when SQLite finds
+    the file damaged (``PRAGMA quick_check``, read-only), else None. Other URIs, and a missing file: None."""
+    import sqlite3
+
+    db = _sqlite_path(uri or tracking_uri(workspace))
+    if db is None or not db.is_file():
+        return None
+    try:
+        con = sqlite3.connect(db.resolve().as_uri() + "?mode=ro", uri=True, timeout=5)
+        try:
+            rows = con.execute("PRAGMA quick_check(1)").fetchall()
+        finally:
+            con.close()
+        detail = None if rows == [("ok",)] else str(rows[0][0] if rows else "quick_check gave no answer")
+    except sqlite3.DatabaseError as exc:
+        if not is_store_damage(exc):
+            return None  # locked or unreadable for another reason: not ours to call damaged
+        detail = str(exc)
+    return damaged_store_message(db, detail) if detail else None
+
+
+def source_tags(pipeline_file: Path | None = None) -> dict[str, str]:
+    """The source tags MLflow's fluent API puts on a run (``mlflow.user``, ``mlflow.source.name``/``type``,
+    ``mlflow.source.git.commit``...), from its run-context registry, so our client-made parent runs carry them too.
+    Without a git commit there (the entry point is not in a checkout), the commit of the pipeline file's checkout.
+    Never raises; falls back to the user and the command when the registry is not there."""
+    tags: dict[str, str] = {}
+    try:
+        from mlflow.tracking.context.registry import resolve_tags
+
+        tags = {str(k): str(v) for k, v in resolve_tags().items()}
+    except Exception:  # noqa: BLE001 - moved in another MLflow version: the fallback below
+        import getpass
+
+        with contextlib.suppress(Exception):
+            tags["mlflow.user"] = getpass.getuser()
+        tags.setdefault("mlflow.source.name", sys.argv[0] if sys.argv and sys.argv[0] else "orchestrate")
+        tags.setdefault("mlflow.source.type", "LOCAL")
+    if "mlflow.source.git.commit" not in tags and pipeline_file is not None:
+        import subprocess
+
+        with contextlib.suppress(Exception):
+            out = subprocess.run(
+                ["git", "-C", str(Path(pipeline_file).resolve().parent), "rev-parse", "HEAD"],
+                capture_output=True, text=True, timeout=5, check=True,
+            )  # fmt: skip
+            if re.fullmatch(r"[0-9a-f]{40,64}", out.stdout.strip()):
+                tags["mlflow.source.git.commit"] = out.stdout.strip()
+    return tags
 
 
 @dataclass
@@ -340,6 +431,8 @@ def _error_code(exc: BaseException) -> str | None:
 
 
 def _is_permanent(exc: BaseException) -> bool:
+    if is_store_damage(exc):  # MLflow reports it as a bad request; spooled, it replays into the recovered store
+        return False
     if isinstance(exc, _Unresolved | FileNotFoundError | NotADirectoryError | ValueError | TypeError):
         return _error_code(exc) is None or _error_code(exc) in _PERMANENT_CODES
     return _error_code(exc) in _PERMANENT_CODES
@@ -520,6 +613,35 @@ class Tracker:
         record = {"op": "artifact", "run": run_id, "path": str(Path(path).resolve()), "artifact_path": artifact_path}
         self._guarded(record)
 
+    def log_inputs(self, run_id: str, datasets: list[Mapping[str, Any]]) -> None:
+        """Record datasets as MLflow inputs of the run; spooled like every other operation.
+
+        Each item: ``name``, ``digest`` (the dataset's fingerprint), ``source`` (its root), optional ``context``
+        (training, validation, evaluation: MLflow's ``mlflow.data.context`` input tag), ``profile`` and ``tags``.
+        """
+        items = []
+        for d in datasets or ():
+            items.append({
+                "name": str(d["name"])[:500], "digest": str(d["digest"])[:36], "source": str(d.get("source") or ""),
+                "source_type": str(d.get("source_type") or "local"), "context": d.get("context"),
+                "profile": d.get("profile"), "tags": _clean_map(d.get("tags"), MAX_TAG_VAL_LENGTH),
+            })  # fmt: skip
+        if items:
+            self._guarded({"op": "inputs", "run": run_id, "datasets": items})
+
+    def system_metrics(self, run_id: str, interval_s: float | None = None) -> _SystemMetrics:
+        """Start sampling CPU, memory, disk and network (psutil) into the run's ``system/*`` metrics, MLflow's
+        names, through the usual batching and spool; call ``.stop()`` on the result. Interval: ``interval_s``,
+        else $MLFLOW_SYSTEM_METRICS_SAMPLING_INTERVAL, else 10 s. Without psutil: one warning, nothing sampled."""
+        if interval_s is None:
+            try:
+                interval_s = float(os.environ.get("MLFLOW_SYSTEM_METRICS_SAMPLING_INTERVAL", "10"))
+            except ValueError:
+                interval_s = 10.0
+        sampler = _SystemMetrics(self, run_id, max(0.05, interval_s))
+        sampler.start()
+        return sampler
+
     def log_text(self, run_id: str, text: str, artifact_file: str) -> None:
         """Attach a text artifact (e.g. the resolved YAML); spooled with its content."""
         self._guarded({"op": "text", "run": run_id, "text": str(text), "artifact_file": artifact_file})
@@ -682,10 +804,10 @@ class Tracker:
     def _configure_http(self) -> None:
         # MLflow reads these on every request (mlflow.utils.rest_utils.http_request), so setting them here is
         # enough; they are process-wide, which is what an orchestrator process wants anyway.
-        os.environ["MLFLOW_HTTP_REQUEST_MAX_RETRIES"] = str(max(0, self.retries))
-        os.environ["MLFLOW_HTTP_REQUEST_TIMEOUT"] = str(max(1, math.ceil(self.timeout_s)))  # an int in MLflow
-        os.environ["MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR"] = "0"
-        os.environ["MLFLOW_HTTP_REQUEST_BACKOFF_JITTER"] = "0"
+        # Only defaults: a value the user exported (e.g. a longer timeout for a slow server) is kept.
+        retries, timeout = str(max(0, self.retries)), str(max(1, math.ceil(self.timeout_s)))  # an int in MLflow
+        for name, value in zip(HTTP_DEFAULTS, (retries, timeout, "0", "0"), strict=True):
+            _env_default(name, value)
         # MLflow prints two "View run ... at" lines per ended run on stdout; the CLI's stdout is its own.
         os.environ.setdefault("MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT", "true")
 
@@ -729,6 +851,10 @@ class Tracker:
         self._retry_at = time.monotonic() + self.retry_after_s
         if not self._outage:
             self._outage = True
+            db = _sqlite_path(self.uri)
+            if db is not None and is_store_damage(exc):
+                self._warn(f"tracking: {damaged_store_message(db, _describe(exc))}; spooling to {self.spool_dir}")
+                return
             self._warn(
                 f"tracking server unreachable at {self.uri} ({_describe(exc)}); spooling to {self.spool_dir}, "
                 "replay with `orchestrate sync`"
@@ -885,15 +1011,20 @@ class Tracker:
         if exp is None:
             location = None if _is_http(self.uri) else (artifact_root(self.workspace) / _slug(name)).as_uri()
             try:
-                exp_id = client.create_experiment(name, artifact_location=location)
+                exp_id = client.create_experiment(
+                    name, artifact_location=location, tags={EXPERIMENT_KIND_TAG: EXPERIMENT_KIND}
+                )
             except Exception as exc:
                 if _error_code(exc) != "RESOURCE_ALREADY_EXISTS":  # another process created it just now
                     raise
-                exp_id = client.get_experiment_by_name(name).experiment_id
+                exp = client.get_experiment_by_name(name)
+                exp_id = exp.experiment_id
         else:
             exp_id = exp.experiment_id
             if exp.lifecycle_stage == "deleted":
                 client.restore_experiment(exp_id)
+        if exp is not None and EXPERIMENT_KIND_TAG not in exp.tags:  # ours from before the tag; a user's kind stays
+            client.set_experiment_tag(exp_id, EXPERIMENT_KIND_TAG, EXPERIMENT_KIND)
         self._experiments[name] = exp_id
         return exp_id
 
@@ -998,6 +1129,19 @@ class Tracker:
                 raise FileNotFoundError(f"artifact {path} no longer exists")
         elif op == "text":
             client.log_text(real, record["text"], record["artifact_file"])
+        elif op == "inputs":
+            from mlflow.entities import Dataset, DatasetInput, InputTag
+
+            inputs = []
+            for d in record.get("datasets", ()):
+                tags = [InputTag(k, v) for k, v in (d.get("tags") or {}).items()]
+                if d.get("context"):
+                    tags.append(InputTag(DATASET_CONTEXT_TAG, str(d["context"])))
+                profile = json.dumps(d["profile"], sort_keys=True) if d.get("profile") is not None else None
+                source = json.dumps({"uri": d.get("source") or ""})
+                dataset = Dataset(d["name"], d["digest"], d.get("source_type") or "local", source, profile=profile)
+                inputs.append(DatasetInput(dataset, tags))
+            client.log_inputs(real, datasets=inputs)
         else:
             raise ValueError(f"unknown spooled operation {op!r}")
         return True
@@ -1081,6 +1225,72 @@ class Tracker:
                         self._retry_at = time.monotonic() + self.retry_after_s
             except Exception as exc:  # noqa: BLE001 - the thread must survive anything
                 self._internal_error(exc)
+
+
+class _SystemMetrics(threading.Thread):
+    """Samples the machine into a run's ``system/*`` metrics (MLflow's system-metric names, so its UI's System
+    metrics tab shows them) until :meth:`stop`: once at start, every ``interval_s``, once at stop."""
+
+    def __init__(self, tracker: Tracker, run_id: str, interval_s: float) -> None:
+        super().__init__(name="mlflow-system-metrics", daemon=True)
+        self.tracker, self.run_id, self.interval_s = tracker, run_id, interval_s
+        self._halt = threading.Event()
+        self._net0 = None
+
+    def sample(self) -> dict[str, float]:
+        import psutil
+
+        mem = psutil.virtual_memory()
+        disk = psutil.disk_usage(str(self.tracker.workspace))
+        out = {
+            "system/cpu_utilization_percentage": psutil.cpu_percent(),
+            "system/system_memory_usage_megabytes": (mem.total - mem.available) / 1e6,
+            "system/system_memory_usage_percentage": mem.percent,
+            "system/disk_usage_percentage": disk.percent,
+            "system/disk_usage_megabytes": disk.used / 1e6,
+            "system/disk_available_megabytes": disk.free / 1e6,
+        }
+        with contextlib.suppress(Exception):
+            net = psutil.net_io_counters()
+            self._net0 = self._net0 or net
+            out["system/network_receive_megabytes"] = (net.bytes_recv - self._net0.bytes_recv) / 1e6
+            out["system/network_transmit_megabytes"] = (net.bytes_sent - self._net0.bytes_sent) / 1e6
+        torch = sys.modules.get("torch")  # a GPU's memory when the stage already uses one; never imports torch
+        with contextlib.suppress(Exception):
+            if torch is not None and torch.cuda.is_available():
+                for i in range(torch.cuda.device_count()):
+                    free, total = torch.cuda.mem_get_info(i)
+                    out[f"system/gpu_{i}_memory_usage_megabytes"] = (total - free) / 1e6
+                    out[f"system/gpu_{i}_memory_usage_percentage"] = 100.0 * (total - free) / total
+        return out
+
+    def _log(self) -> None:
+        try:
+            values = self.sample()
+        except ImportError:
+            self.tracker._warn_once("psutil", "tracking: runtime.system_metrics needs psutil (pip install psutil)")
+            self._halt.set()
+            return
+        except Exception as exc:  # noqa: BLE001 - sampling must never stop a stage
+            self.tracker._internal_error(exc)
+            return
+        # Steps continue after those already recorded (a resumed stage), so no sample is dropped as a repeat.
+        steps = self.tracker._known_steps(self.run_id)
+        step = max((steps.get(k, -1) for k in values), default=-1) + 1
+        self.tracker.log_metrics(self.run_id, values, step)
+
+    def run(self) -> None:
+        self._log()
+        while not self._halt.wait(self.interval_s):
+            self._log()
+
+    def stop(self) -> None:
+        """Take a last sample and stop; never raises."""
+        if self._halt.is_set():
+            return
+        self._halt.set()
+        self.join(timeout=5)
+        self._log()
 
 
 def sync_workspace(

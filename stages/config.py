@@ -51,6 +51,8 @@ class Runtime(Strict):
     # Off a terminal (nohup, Slurm, CI logs) the bar becomes one plain line every this many seconds.
     progress_every: Annotated[float, Field(gt=0)] = 30.0
     threads: Annotated[int, Field(ge=0, le=512)] = 0  # 0 = torch's default
+    # Sample CPU, memory, disk and network (psutil) into the stage's MLflow run as system/* metrics.
+    system_metrics: bool = False
 
 
 class DataRef(Strict):
