@@ -26,6 +26,7 @@ from pydantic import BaseModel, Field, ValidationError, field_validator
 
 from stages.config import DataRef, ModelConfig, Runtime, StageConfig, Strict, check_name
 from stages.kinds_config import KIND_CONFIGS, NEEDS_GROUND_TRUTH, TRAINS
+from stages.schedule import ADAPTATION_FIELDS
 
 # Limits that make hostile or accidental inputs fail fast; real pipeline files are a few hundred nodes.
 MAX_FILE_BYTES = 1 << 20
@@ -954,6 +955,8 @@ def _stage(
             body["runtime"] = dict(runtime_raw)
     elif isinstance(own, dict):
         body["runtime"] = {**runtime_raw, **own}
+    if kind == "pretrain" and (upstream is not None or raw.get("from_checkpoint") is not None):
+        body = {**ADAPTATION_FIELDS, **body}  # adapting trained weights, not pre-training from scratch
     try:
         config = KIND_CONFIGS[kind].model_validate(body)
     except ValidationError as exc:

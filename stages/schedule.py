@@ -46,6 +46,13 @@ PRESET_FIELDS: dict[str, dict] = {
 }
 
 
+# A `pretrain` stage that starts from trained weights adapts them to new (unlabeled) images; these defaults replace
+# the paper's pre-training ones there. BatchNorm frozen: batch-1 statistics of a few target crops otherwise overwrite
+# what supervision taught (docs/benchmarks.md, "Unsupervised adaptation": EPE 2.69 -> 2.09 +- 0.44 px frozen
+# against 2.51 +- 0.03 px training BatchNorm, four seeds).
+ADAPTATION_FIELDS: dict[str, object] = {"batchnorm": "frozen"}
+
+
 def preset_rounds(preset: str, iterations: int | None = None) -> list[Round]:
     """The preset's rounds; with `iterations`, each round is bounded by that many iterations instead of epochs
     (for small runs), keeping its weights and LR rule."""

@@ -236,3 +236,21 @@ def test_paper_lr_rules_equal_the_authors_epoch_rules():
         assert sceneflow.factor_at(epoch, 0, 1) == 1 / 2 ** (epoch // 10)  # dltrainer.adjust_learning_rate
     ds_epochs, ds_rule, _ = PRESETS["drivingstereo"]
     assert ds_rule == LRRule(rule="constant") and max(ds_epochs) <= 10  # their halving never fires within 10 epochs
+
+
+def test_pretrain_from_trained_weights_adapts_with_frozen_batchnorm(tmp_path):
+    from orchestrator.spec import load_pipeline
+
+    (tmp_path / "p.yaml").write_text(
+        "name: p\nmodel: {arch: esnet, width: 0.25}\n"
+        "datasets:\n  k: {kind: kitti2015, synthetic: {pairs: 4, seed: 1, size: [320, 128], test_pairs: 2}}\n"
+        "stages:\n"
+        "  pre: {kind: pretrain, data: k:train, iterations: 2}\n"
+        "  sup: {kind: train, from: pre, data: k:train, preset: quick, iterations_per_round: 2}\n"
+        "  adapt: {kind: pretrain, from: sup, data: k:train, iterations: 2}\n"
+        "  adapt_bn: {kind: pretrain, from: sup, data: k:train, iterations: 2, batchnorm: train}\n"
+    )
+    stages = load_pipeline(tmp_path / "p.yaml").stages
+    assert stages["pre"].config.batchnorm == "train"  # the paper's pre-training from scratch
+    assert stages["adapt"].config.batchnorm == "frozen"  # adaptation of trained weights
+    assert stages["adapt_bn"].config.batchnorm == "train"  # a stage's own value wins
