@@ -375,29 +375,69 @@ def sync(workspace):
                            "run `orchestrate sync` again once MLflow answers")  # fmt: skip
 
 
-@main.command()
+def _check_port_free(host: str, port: int) -> None:
+    """Exit 2 with one line when ``host:port`` cannot be bound (in use, or not an address of this machine).
+
+    The socket sets SO_REUSEADDR, as uvicorn does, so a port in TIME_WAIT counts as free and only a listener
+    (another UI, another server) counts as in use.
+    """
+    import errno
+    import socket
+
+    try:
+        family, kind, proto, _, addr = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0]
+    except (socket.gaierror, UnicodeError) as exc:
+        _fail(EXIT_BAD_INPUT, f"--host {host}: not an address ({exc})")
+    with socket.socket(family, kind, proto) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(addr)
+        except OSError as exc:
+            if exc.errno == errno.EADDRINUSE:
+                _fail(EXIT_BAD_INPUT, f"port {port} on {host} is already in use: stop what serves it or pick --port")
+            _fail(EXIT_BAD_INPUT, f"cannot listen on {host}:{port} ({exc.strerror or exc})")
+
+
+@main.command(context_settings={"ignore_unknown_options": True, "allow_extra_args": True})
 @workspace_option
 @click.option("--host", default="127.0.0.1", show_default=True, help="Interface to bind (loopback by default).")
 @click.option("--port", type=click.IntRange(1, 65535), default=5000, show_default=True)
+@click.argument("mlflow_args", nargs=-1, type=click.UNPROCESSED)
 @handles_errors
-def ui(workspace, host, port):
-    """Start the MLflow UI on the workspace's tracking store."""
+def ui(workspace, host, port, mlflow_args):
+    """Start the MLflow UI on the workspace's tracking store.
+
+    Other options go to `mlflow ui` unchanged and win over ours (e.g. `--workers 4`, `--allowed-hosts H`).
+    With MLFLOW_TRACKING_URI set to a tracking server (http/https), that server already serves the UI:
+    its URL is printed and nothing is started.
+    """
     from .store import workspace_path
     from .tracking import ensure_store, tracking_uri
 
     root = workspace_path(workspace)
     uri = tracking_uri(root)
+    if uri.startswith(("http://", "https://")):
+        click.echo(f"MLflow UI on {uri} (MLFLOW_TRACKING_URI's server serves it; not starting another)")
+        if mlflow_args:
+            click.echo(f"note: not used: {' '.join(mlflow_args)}", err=True)
+        return
     if uri.startswith("sqlite"):
         from .tracking import store_damage
 
         if damage := store_damage(root):  # a truncated mlflow.db: one line and the recovery, not a traceback
             _fail(EXIT_BAD_INPUT, damage)
+    _check_port_free(host, port)
+    if uri.startswith("sqlite"):
         ensure_store(root)
-    cmd = ["mlflow", "ui", "--backend-store-uri", uri, "--host", host, "--port", str(port)]
+    # This interpreter's MLflow, not whatever `mlflow` PATH finds (none, without an activated venv). One worker:
+    # a UI for one user; `--workers N` among the extra options overrides it (click keeps an option's last value).
+    cmd = [sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", uri, "--host", host, "--port", str(port)]
+    cmd += ["--workers", "1"]
     if uri.startswith("sqlite"):
         cmd += ["--default-artifact-root", (root / "mlartifacts").as_uri()]
+    cmd += list(mlflow_args)
     click.echo(f"MLflow UI on http://{host}:{port} (store {uri})")
-    os.execvp(cmd[0], cmd)
+    os.execv(cmd[0], cmd)
 
 
 @main.group()
