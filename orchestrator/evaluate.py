@@ -11,6 +11,7 @@ from esnet.allocator import retain_freed_memory
 from esnet.data import DataError, build_dataset, normalize, read_image, write_disparity_png, write_pfm
 from esnet.metrics import DisparityMetrics
 from esnet.models import load_model, predict
+from esnet.progress import Progress
 from esnet.protocols import AUTHORS_KINDS, AuthorsMetrics
 from stages.evaluation import predictions, score, sgbm_predictions, visualize_pair
 
@@ -90,7 +91,10 @@ def evaluate_checkpoint(
         retain_freed_memory()
         produced = predictions(load_model(checkpoint, map_location=dev), dataset, dev, max_pairs, protocol)
     pairs, results = [], []
+    total = len(dataset) if max_pairs is None else min(max_pairs, len(dataset))
+    bar = Progress(total, f"evaluating {kind}", unit="pair")
     for i, r in enumerate(produced):
+        bar.update()
         results.append(r)
         if visualize is not None:
             visualize_pair(r, visualize, i)
@@ -106,6 +110,7 @@ def evaluate_checkpoint(
         pairs.append(entry)
         if save_predictions is not None:
             save_prediction(save_predictions, r.sample["id"], i, kind, r.disparity, prediction_format)
+    bar.close()
     metrics = score(results, protocol=protocol, kind=kind)
     shown = None if checkpoint is None else str(checkpoint)
     report = {"checkpoint": shown, "method": method, "data": data, "metrics": metrics, "pairs": pairs}
