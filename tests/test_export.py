@@ -14,6 +14,7 @@ from esnet.data import SceneFlow, read_disparity_png
 from esnet.export import ExportError, export_onnx, missing_dependencies, parity_inputs, parse_size
 from esnet.models import build_model, load_model, predict, save_model
 from esnet.models.blocks import cat_channels
+from esnet.ops import cost_volume, warping
 from orchestrator.cli import main
 from stages import get_kind
 from stages.config import ModelConfig
@@ -46,9 +47,9 @@ def no_custom_functions(monkeypatch):
     def refuse(*_a, **_k):
         raise AssertionError("a custom autograd function ran under export_mode")
 
-    for cls in (ops._BandCorrelation, ops._FlatBandCorrelation, ops._LocalPlanes):
+    for cls in (cost_volume._BandCorrelation, cost_volume._FlatBandCorrelation, cost_volume._LocalPlanes):
         monkeypatch.setattr(cls, "apply", refuse)
-    monkeypatch.setattr(ops, "_sample_rows", refuse)
+    monkeypatch.setattr(warping, "_sample_rows", refuse)
     from esnet.models import blocks
 
     monkeypatch.setattr(blocks._CatChannels, "apply", refuse)
@@ -212,8 +213,9 @@ def test_smoke_trained_esnet_exports_at_128x256_within_a_hundredth_of_a_pixel(tr
 @needs_onnx
 def test_export_refuses_and_writes_nothing_when_onnxruntime_disagrees(tmp_path, monkeypatch):
     ckpt = save_model(build_model("esnet", width=0.0625), tmp_path / "m.pt")
-    real = ops._gather_rows
-    monkeypatch.setattr(ops, "_gather_rows", lambda x, px, padding: real(x, px + 0.5, padding))  # a wrong export path
+    real = warping._gather_rows
+    # a wrong export path
+    monkeypatch.setattr(warping, "_gather_rows", lambda x, px, padding: real(x, px + 0.5, padding))
     out = tmp_path / "m.onnx"
     r = CliRunner().invoke(main, ["export", "--checkpoint", str(ckpt), "--out", str(out), "--size", "64x128"])
     assert r.exit_code == 2, r.output

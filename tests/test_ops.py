@@ -172,7 +172,7 @@ def test_correlation_gradcheck(B, C, H, W, D):
 def test_correlation_row_blocking_values_and_gradcheck(layout, W, D, block):
     # The public op only cuts rows wider than 32 px; force narrow blocks (halo over 1-2 previous blocks, a padded
     # last block, a single displacement) on tiny maps so that the full Jacobian check stays cheap.
-    from esnet.ops import _band_correlation
+    from esnet.ops.cost_volume import _band_correlation
 
     memory_format = torch.channels_last if layout == "nhwc" else torch.contiguous_format
     left = rand(2, 3, 2, W, seed=35).contiguous(memory_format=memory_format).requires_grad_()
@@ -187,7 +187,7 @@ def test_flat_band_correlation_values_and_gradcheck(lo, hi, W, block):
     # The NHWC path of correlation (d = 0 .. D-1) and of local_correlation (d = -R .. R) reads both maps as one
     # flat pixel sequence: windows cross rows (masked), the first and last reach past the maps (padded copies),
     # rows may need padding to whole blocks, and on the tiniest maps one window spans several rows.
-    from esnet.ops import _flat_correlation
+    from esnet.ops.cost_volume import _flat_correlation
 
     nhwc = torch.channels_last
     left = rand(2, 3, 2, W, seed=37).contiguous(memory_format=nhwc).requires_grad_()
