@@ -190,11 +190,16 @@ def plan_cmd(pipelines, workspace, overrides, seeds):
             elif p.state in (RUN, RESUME, UNKNOWN) and p.key:
                 earlier[p.key] = f"{spec.name}:{p.name}"
             counts[action] = counts.get(action, 0) + 1
-            rows.append(
-                [p.name, p.kind, p.upstream or "-", p.data, p.key or "?", action + (f"  {note}" if note else "")]
-            )
+            start = p.upstream or _checkpoint_name(spec, p.name)
+            rows.append([p.name, p.kind, start, p.data, p.key or "?", action + (f"  {note}" if note else "")])
         click.echo(_table(rows, indent="  "))
     click.echo("in all: " + ", ".join(f"{n} {a}" for a, n in sorted(counts.items())))
+
+
+def _checkpoint_name(spec, stage: str) -> str:
+    """The `from` column of a stage that starts from a file (`from_checkpoint:`): the file's name."""
+    path = spec.stages[stage].from_checkpoint
+    return f"file:{path.name}" if path is not None else "-"
 
 
 _STATUS_METRICS = ("epe", "d1_all", "mask_auc", "val_epe", "val_d1_all", "bench_ms", "steps")
@@ -344,6 +349,46 @@ def export_cmd(checkpoint, out, size, tolerance):
         f"{out}: {model.arch} width {model.width:g}, input {hw[0]}x{hw[1]}, max |onnxruntime - pytorch| "
         f"{parity.max_abs_diff:.6f} px (random {parity.random:.6f}, rendered {parity.rendered:.6f}; "
         f"tolerance {tolerance:g})"
+    )
+
+
+AUTHORS_ARCHS = {"fadnets": "DispNetC", "esnet": "ESNet", "esnet_m": "ESNet_M"}  # ours -> their class
+
+
+@main.command(name="import-weights")
+@click.option("--from-authors", "source", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="A checkpoint of the authors' code (macrohuang1993/ESNet): {'state_dict': ...}, keys with "
+                   "nn.DataParallel's `module.` or without.")  # fmt: skip
+@click.option("--arch", required=True, type=click.Choice(list(AUTHORS_ARCHS)),
+              help="Their network: fadnets (their DispNetC), esnet (ESNet) or esnet_m (ESNet_M).")  # fmt: skip
+@click.option("--out", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="The model checkpoint of ours to write (.pt): for evaluate, predict, export and a "
+                   "pipeline's `from_checkpoint:`.")  # fmt: skip
+@handles_errors
+def import_weights(source, arch, out):
+    """Turn a checkpoint of the authors' code into one of ours: their layer names become ours and conv3_1's input
+    channels are reordered, so the network predicts what theirs predicts. Loaded weights_only (nothing in the
+    file runs); an unknown layout, a missing or unexpected tensor or a shape mismatch is refused (exit 2), naming
+    the tensor. The output (written atomically) records the source file and its sha256."""
+    if not out.parent.is_dir():
+        _fail(EXIT_BAD_INPUT, f"--out {out}: folder {out.parent} does not exist (create it first)")
+    if os.path.realpath(out) == os.path.realpath(source) or (
+        out.exists() and source.exists() and os.path.samefile(out, source)
+    ):
+        _fail(EXIT_BAD_INPUT, f"--out {out} is the --from-authors file: write the import to another file")
+    from esnet.models import load_authors_checkpoint, save_model
+
+    from .store import sha256_file
+
+    model = load_authors_checkpoint(source, arch)  # refuses first: a missing or foreign file is one line
+    sha = sha256_file(source)
+    meta = {"imported_from": "authors", "authors_class": AUTHORS_ARCHS[arch],
+            "source_path": str(source.resolve()), "source_sha256": sha}  # fmt: skip
+    save_model(model, out, **meta)
+    tensors = len(model.state_dict())
+    click.echo(
+        f"{out}: {arch} width {model.width:g} ({tensors} tensors) from the authors' {AUTHORS_ARCHS[arch]} in "
+        f"{source} (sha256 {sha[:16]}...)"
     )
 
 

@@ -2,7 +2,8 @@
 
 A stage key (DESIGN section 8) hashes everything that changes the stage's result and nothing else: the stage kind,
 its result-changing config (`key_fields()`, no runtime), the model config, the identity and split of every dataset
-it reads, the pipeline seed, the upstream stage's key and the package version. Names of stages, datasets and
+it reads, the pipeline seed, the upstream stage's key (or, for `from_checkpoint:`, the file's sha256) and the
+package version. Names of stages, datasets and
 pipelines are left out, so two pipelines that spell the same computation differently share its keys.
 """
 
@@ -123,6 +124,8 @@ def stage_keys(spec: PipelineSpec, dataset_identity: DatasetIdentity, version: s
         if stage.upstream is not None and upstream is None:
             keys[name] = None
             continue
+        if stage.checkpoint_sha256 is not None:  # `from_checkpoint:` the file's content, not its path
+            upstream = "sha256:" + stage.checkpoint_sha256
         config = stage.config.key_fields()
         known = True
         for field_name in ("data", "val"):

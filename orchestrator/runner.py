@@ -27,7 +27,7 @@ from . import __version__
 from .context import StopFlag, warn
 from .data import Datasets, require_ground_truth
 from .graph import stage_keys, topological_order
-from .spec import PipelineSpec, StageSpec
+from .spec import PipelineSpec, SpecError, StageSpec
 from .store import LockHeld, StageDir, Workspace, read_json, sha256_file
 
 DONE, REUSE, RESUME, RUN, UNKNOWN = "done", "reuse", "resume", "run", "unknown"
@@ -71,6 +71,7 @@ def plan(spec: PipelineSpec, workspace: Workspace | None, datasets: Datasets, st
     keys = stage_keys(spec, identity, __version__)
     if strict_data:
         require_ground_truth(spec, datasets)
+        check_from_checkpoints(spec)
     previous = workspace.pipeline_record(spec.name, spec.seed) if workspace and workspace.exists else None
     mine = (previous or {}).get("stages", {})
     out = []
@@ -96,6 +97,55 @@ def plan(spec: PipelineSpec, workspace: Workspace | None, datasets: Datasets, st
                 p.state = RESUME
         out.append(p)
     return out
+
+
+def check_from_checkpoints(spec: PipelineSpec) -> None:
+    """Every `from_checkpoint:` file is a model checkpoint of ours (loaded weights_only) holding the pipeline's
+    network; SpecError at the place that names it otherwise."""
+    for st in spec.stages.values():
+        if st.from_checkpoint is None:
+            continue
+        from esnet.models import CheckpointLoadError, read_checkpoint
+
+        try:
+            ckpt = read_checkpoint(st.from_checkpoint)
+        except CheckpointLoadError as exc:
+            raise SpecError(
+                st.checkpoint_at,
+                f"stage '{st.name}': from_checkpoint {exc} (a file of the authors' code becomes one with "
+                "`orchestrate import-weights --from-authors FILE --arch ARCH --out FILE.pt`)",
+            ) from None
+        held, model = (ckpt.get("arch"), ckpt.get("width")), (spec.model.arch, spec.model.width)
+        if held != model:
+            raise SpecError(
+                st.checkpoint_at,
+                f"stage '{st.name}': from_checkpoint {st.from_checkpoint} holds {held[0]} width {held[1]:g}, but the "
+                f"pipeline's model is {model[0]} width {model[1]:g} (set `model:` to the file's network)",
+            )
+
+
+def _checkpoint_unchanged(st: StageSpec) -> None:
+    """The stage's `from_checkpoint:` file still has the sha256 its key was computed from."""
+    try:
+        now = sha256_file(st.from_checkpoint)
+    except OSError as exc:
+        raise SpecError(
+            st.checkpoint_at,
+            f"stage '{st.name}': cannot read from_checkpoint file {st.from_checkpoint}: {exc.strerror or exc}",
+        ) from None
+    if now != st.checkpoint_sha256:
+        raise SpecError(
+            st.checkpoint_at,
+            f"stage '{st.name}': from_checkpoint file {st.from_checkpoint} changed since the pipeline was read "
+            f"(sha256 {now[:16]}..., keyed by {st.checkpoint_sha256[:16]}...): run again to key the stage by the "
+            "file as it is now",
+        )
+
+
+def _checkpoint_tags(st: StageSpec) -> dict[str, str]:
+    if st.from_checkpoint is None:
+        return {}
+    return {"from_checkpoint": str(st.from_checkpoint), "from_checkpoint_sha256": st.checkpoint_sha256}
 
 
 @dataclass
@@ -266,7 +316,7 @@ class Runner:
             parent, spec.experiment, p.name,
             tags={"stage": p.name, "stage_key": p.key, "kind": p.kind, "reused_from": str(done.get("run_id")),
                   "checkpoint_path": str(done.get("checkpoint_path") or ""),
-                  "checkpoint_sha256": str(done.get("sha256") or "")},
+                  "checkpoint_sha256": str(done.get("sha256") or ""), **_checkpoint_tags(spec.stages[p.name])},
             params={},
             resume_run_id=self._stage_run(parent, spec, p, reused=True),  # one made before a kill: no second one
         )  # fmt: skip
@@ -285,9 +335,13 @@ class Runner:
             up = self.workspace.stage(record["keys"][st.upstream])
             up.record(verify=True)  # a damaged hand-over must not start a stage from wrong weights
             upstream = up.final
+        elif st.from_checkpoint is not None:
+            _checkpoint_unchanged(st)  # the key was computed from the file as it was read: it must still be that
+            upstream = st.from_checkpoint
         run_id = self.tracker.start_stage_run(
             parent, spec.experiment, p.name,
-            tags={"stage": p.name, "stage_key": p.key, "kind": p.kind, "pipeline": spec.name},
+            tags={"stage": p.name, "stage_key": p.key, "kind": p.kind, "pipeline": spec.name,
+                  **_checkpoint_tags(st)},
             params=_flatten("", st.config.model_dump(mode="json"), {}),
             # run.json is written just after the run is created: a kill in between leaves the run to find by tags
             resume_run_id=info.get("run_id") or self._stage_run(parent, spec, p),
@@ -372,6 +426,7 @@ class Runner:
         job.write_text(json.dumps({
             "workspace": str(self.workspace.root), "pipeline": str(spec.path), "resolved": spec.resolved,
             "stage": p.name, "key": p.key, "run_id": run_id, "seed": spec.seed,
+            "checkpoint_sha256": spec.stages[p.name].checkpoint_sha256,
         }))  # fmt: skip
         cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={self.nproc}",
                "-m", "orchestrator.worker", str(job)]  # fmt: skip

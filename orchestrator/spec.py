@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import hashlib
 import os
 import re
 from collections.abc import Iterable, Mapping
@@ -52,7 +53,7 @@ NO_GROUND_TRUTH = {("kitti2015", "test")}
 SCHEDULE_TAGS = {"sceneflow": "SF", "drivingstereo": "DS", "kitti2015": "K", "middlebury2014": "MB", "pairs": "P"}
 TOP_KEYS = ("name", "experiment", "seed", "schedule", "model", "runtime", "tracking", "datasets", "stages", "extends")
 DEFAULT_EXPERIMENT = "esnet"  # when neither the pipeline nor $MLFLOW_EXPERIMENT_NAME names one
-STAGE_KEYS = ("kind", "from")
+STAGE_KEYS = ("kind", "from", "from_checkpoint")
 # Top-level keys starting with `x-` are ignored (as in compose files), so `x-defaults: &d {...}` can hold anchors.
 EXTENSION_PREFIX = "x-"
 
@@ -752,7 +753,9 @@ class DatasetSpec:
 @dataclass(frozen=True)
 class StageSpec:
     """A stage: `upstream` is the stage it starts from (`from:`); `config` is the typed KIND_CONFIGS model with
-    the pipeline runtime merged under the stage's; `line`/`at` place the stage's name, `from_at` its `from:`."""
+    the pipeline runtime merged under the stage's; `line`/`at` place the stage's name, `from_at` its `from:`.
+    `from_checkpoint` is the model file it starts from instead (`from_checkpoint:`, absolute), `checkpoint_sha256`
+    that file's sha256 when the pipeline was read (it keys the stage), `checkpoint_at` the place that names it."""
 
     name: str
     kind: str
@@ -761,6 +764,9 @@ class StageSpec:
     line: int
     at: Location
     from_at: Location | None = None
+    from_checkpoint: Path | None = None
+    checkpoint_sha256: str | None = None
+    checkpoint_at: Location | None = None
 
     @property
     def trains(self) -> bool:
@@ -857,6 +863,8 @@ def _validate(tree: _Node, path: Path, shown: str, env: Mapping[str, str] | None
     stages_tree = tree.value["stages"]
     for name, raw in top.stages.items():
         stages[name] = _stage(name, raw, stages_tree.value[name], tree, runtime_raw, datasets)
+        if stages[name].from_checkpoint is not None:  # the resolved document reloads to the same file anywhere
+            doc["stages"][name]["from_checkpoint"] = str(stages[name].from_checkpoint)
 
     from orchestrator.graph import order_stages  # graph imports this module; one place checks the edges
 
@@ -982,7 +990,58 @@ def _stage(
             f"stage '{name}': `method: sgbm` evaluates OpenCV's StereoSGBM, which starts from no weights "
             "(remove `from:`, or use `method: network`)",
         )
-    return StageSpec(name, kind, upstream, config, node.place.line, node.place, from_at)
+    checkpoint = sha = checkpoint_at = None
+    if raw.get("from_checkpoint") is not None:
+        checkpoint_at = fields["from_checkpoint"].at
+        if upstream is not None:
+            raise SpecError(
+                checkpoint_at,
+                f"stage '{name}' has both `from:` and `from_checkpoint:`: a stage starts from one set of weights "
+                "(remove one of them)",
+            )
+        if not getattr(config, "uses_network", True):
+            raise SpecError(
+                checkpoint_at,
+                f"stage '{name}': `method: sgbm` evaluates OpenCV's StereoSGBM, which starts from no weights "
+                "(remove `from_checkpoint:`, or use `method: network`)",
+            )
+        checkpoint, sha = _checkpoint_file(name, fields["from_checkpoint"])
+    return StageSpec(name, kind, upstream, config, node.place.line, node.place, from_at, checkpoint, sha, checkpoint_at)
+
+
+def _checkpoint_file(stage: str, node: _Node) -> tuple[Path, str]:
+    """A stage's `from_checkpoint:` file, absolute, and its sha256. A path written in a pipeline file is relative
+    to that file (a base file's to the base file); one given with `--set` to the current folder."""
+    value = node.value
+    if not isinstance(value, str) or not value.strip():
+        raise SpecError(
+            node.at, f"stage '{stage}': `from_checkpoint` must be the path of a model file (got {_short(value)})"
+        )
+    path = Path(os.path.expanduser(value))
+    if not path.is_absolute() and node.at.note is None:
+        path = Path(node.at.file).parent / path
+    path = Path(os.path.abspath(path))
+    fix = "give the path of a model checkpoint, e.g. one written by `orchestrate import-weights`"
+    if not path.exists():
+        where = "the current folder" if node.at.note is not None else "this pipeline file"
+        raise SpecError(
+            node.at, f"stage '{stage}': from_checkpoint file '{value}' not found ({path}; relative to {where}: {fix})"
+        )
+    if not path.is_file():
+        raise SpecError(node.at, f"stage '{stage}': from_checkpoint '{value}' ({path}) is not a file ({fix})")
+    try:
+        return path, _sha256(path)
+    except OSError as exc:
+        why = exc.strerror or str(exc)
+        raise SpecError(node.at, f"stage '{stage}': cannot read from_checkpoint file {path}: {why}") from None
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
 
 
 def _check_ref(
@@ -1013,10 +1072,13 @@ def _check_ref(
 
 def schedule_label(stages: Mapping[str, StageSpec], datasets: Mapping[str, DatasetSpec], order: list[str]) -> str:
     """`SF*+SF+DS+K`: the dataset tags of the chain of trained stages ending at the last training stage
-    (`*` marks unsupervised pre-training); `untrained` when no stage trains; `SGBM` when no stage runs a network
-    (only the classical baseline)."""
+    (`*` marks unsupervised pre-training), `ckpt+...` when that chain starts from a model file
+    (`from_checkpoint:`); when no stage trains: `ckpt` if a stage runs a network from a file, `untrained` if
+    networks run from scratch only, `SGBM` when no stage runs a network (only the classical baseline)."""
     trained = [n for n in order if stages[n].trains]
     if not trained:
+        if any(s.from_checkpoint is not None for s in stages.values()):
+            return "ckpt"
         return "untrained" if any(s.uses_network for s in stages.values()) else "SGBM"
     chain = []
     name: str | None = trained[-1]
@@ -1025,5 +1087,7 @@ def schedule_label(stages: Mapping[str, StageSpec], datasets: Mapping[str, Datas
         if stage.trains:
             tag = SCHEDULE_TAGS[datasets[stage.config.data.dataset].kind]
             chain.append(tag + "*" if stage.kind == "pretrain" else tag)
+        if stage.from_checkpoint is not None:
+            chain.append("ckpt")
         name = stage.upstream
     return "+".join(reversed(chain))

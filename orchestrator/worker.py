@@ -54,6 +54,10 @@ def main(job_path: str) -> int:
     if st.upstream is not None:
         record = ws.pipeline_record(spec.name, spec.seed) or {}
         upstream = ws.stage(record["keys"][st.upstream]).final
+    elif st.from_checkpoint is not None:
+        if st.checkpoint_sha256 != job.get("checkpoint_sha256"):  # changed after the runner checked it
+            raise ValueError(f"from_checkpoint file {st.from_checkpoint} changed while the stage was starting")
+        upstream = st.from_checkpoint
     ctx = OrchestratorContext(
         name=st.name, config=st.config, model=spec.model, seed=spec.seed, work_dir=sd.root, upstream=upstream,
         spec=spec, datasets=Datasets(ws), tracker=tracker, run_id=job["run_id"], stop=stop, rank=rank,

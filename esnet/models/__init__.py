@@ -3,10 +3,12 @@
 from esnet.models import build_model, predict
 model = build_model("esnet", width=0.25)
 disparity = predict(model, left, right).disparity    # (B, 1, H, W), full-resolution pixels
+model = load_authors_checkpoint("esnet_sceneflow.pth", "esnet")  # the authors' code's checkpoint files
 """
 
 from __future__ import annotations
 
+from .authors import AuthorsCheckpointError, load_authors_checkpoint, to_authors_state_dict
 from .checkpoint import CheckpointLoadError, load_model, read_checkpoint, save_model
 from .inference import Prediction, predict
 from .network import ARCHITECTURES, StereoNet, StereoOutput, check_inputs
@@ -19,14 +21,17 @@ def build_model(name: str, width: float = 1.0, max_disp: int = 192) -> StereoNet
 
 __all__ = [
     "ARCHITECTURES",
+    "AuthorsCheckpointError",
     "CheckpointLoadError",
     "Prediction",
     "StereoNet",
     "StereoOutput",
     "build_model",
     "check_inputs",
+    "load_authors_checkpoint",
     "load_model",
     "predict",
     "read_checkpoint",
     "save_model",
+    "to_authors_state_dict",
 ]
