@@ -1,4 +1,5 @@
-"""The stage graph of a pipeline: edge checks, a stable topological order, and content-addressed stage keys.
+"""The stage graph of a pipeline: a stable topological order (edges checked by orchestrator.spec.checks) and
+content-addressed stage keys.
 
 A stage key (DESIGN section 8) hashes everything that changes the stage's result and nothing else: the stage kind,
 its result-changing config (`key_fields()`, no runtime), the model config, the identity and split of every dataset
@@ -11,12 +12,11 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 
 from esnet.data.synthetic.layouts import GENERATOR_VERSION as SYNTHETIC_GENERATOR_VERSION
-from stages.kinds_config import TRAINS
 
-from .spec import DatasetSpec, PipelineSpec, SpecError, StageSpec, did_you_mean
+from .spec import DatasetSpec, PipelineSpec, order_stages
 
 KEY_HEX = 16
 
@@ -26,61 +26,6 @@ DatasetIdentity = Callable[[DatasetSpec, "str | None"], "str | None"]
 def _digest(payload: object) -> str:
     text = json.dumps(payload, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False)
     return hashlib.sha256(text.encode()).hexdigest()[:KEY_HEX]
-
-
-def _check_edges(stages: Mapping[str, StageSpec]) -> None:
-    """Every `from:` names an existing stage that produces weights, and the `from:` chains have no cycle."""
-    for stage in stages.values():
-        up = stage.upstream
-        if up is None:
-            continue
-        if up not in stages:
-            others = [n for n in stages if n != stage.name]
-            raise SpecError(
-                stage.from_at or stage.at,
-                f"stage '{stage.name}' starts from unknown stage '{up}'{did_you_mean(up, others)}",
-            )
-        if stages[up].kind not in TRAINS and up != stage.name:
-            trainers = [n for n, s in stages.items() if s.kind in TRAINS and n != stage.name]
-            fix = f"start from one of: {', '.join(trainers)}" if trainers else "remove `from:`"
-            article = "an" if stages[up].kind[0] in "aeiou" else "a"
-            raise SpecError(
-                stage.from_at or stage.at,
-                f"stage '{stage.name}' starts from '{up}', {article} {stages[up].kind} stage that produces no weights "
-                f"({fix})",
-            )
-    done: set[str] = set()
-    for name in stages:  # each stage has at most one upstream: follow the chain, a repeat is a cycle
-        path: list[str] = []
-        node: str | None = name
-        while node is not None and node not in done:
-            if node in path:
-                cycle = path[path.index(node) :]
-                first = min(cycle, key=list(stages).index)  # report from the stage written first
-                turn = cycle.index(first)
-                cycle = cycle[turn:] + cycle[:turn]
-                raise SpecError(
-                    stages[first].from_at or stages[first].at,
-                    f"cycle: {' -> '.join([*cycle, first])} (read 'a -> b' as 'a starts from b'; "
-                    "remove one of these `from:`)",
-                )
-            path.append(node)
-            node = stages[node].upstream
-        done.update(path)
-
-
-def order_stages(stages: Mapping[str, StageSpec]) -> list[str]:
-    """Checked, stable topological order of `stages`: YAML order wherever the `from:` edges allow."""
-    _check_edges(stages)
-    order: list[str] = []
-    placed: set[str] = set()
-    pending = list(stages)
-    while pending:  # O(n^2) is nothing for pipeline sizes and keeps the order obvious
-        ready = next(n for n in pending if stages[n].upstream is None or stages[n].upstream in placed)
-        pending.remove(ready)
-        placed.add(ready)
-        order.append(ready)
-    return order
 
 
 def topological_order(spec: PipelineSpec) -> list[str]:
