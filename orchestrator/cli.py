@@ -154,7 +154,7 @@ def run(pipelines, workspace, overrides, seeds, wait, nproc, skip_data_check):
     def make_tracker():
         from .tracking import Tracker
 
-        return Tracker(ws.root)
+        return Tracker(ws.root).open()  # connects and replays what an earlier run spooled
 
     Runner(ws, make_tracker, ["orchestrate", *sys.argv[1:]], wait=wait, nproc=nproc).run(specs)
     click.echo(f"done; compare with: orchestrate compare {' '.join(pipelines)}" + _ws_flag(workspace))

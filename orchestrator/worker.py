@@ -49,7 +49,7 @@ def main(job_path: str) -> int:
     if rank == 0:
         from .tracking import Tracker
 
-        tracker = Tracker(ws.root)
+        tracker = Tracker(ws.root).open()
     upstream = None
     if st.upstream is not None:
         record = ws.pipeline_record(spec.name, spec.seed) or {}

@@ -10,10 +10,11 @@ import time
 from pathlib import Path
 
 import pytest
+from helpers.tracking import latest_metrics, log_params, run_status, sync_workspace
 from mlflow import MlflowClient
 
-from orchestrator import tracking
-from orchestrator.tracking import LOCAL_ID_TAG, PLACEHOLDER_PREFIX, Tracker, ensure_store, tracking_uri
+from orchestrator.tracking import LOCAL_ID_TAG, PLACEHOLDER_PREFIX, Tracker, ensure_store, operations, tracking_uri
+from orchestrator.tracking.spool import Spool
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -66,7 +67,7 @@ def test_tracking_uri_default_and_env(tmp_path, monkeypatch):
 def test_http_settings_are_short(workspace):
     import mlflow.environment_variables as env
 
-    Tracker(workspace, timeout_s=3, retries=1).close()
+    Tracker(workspace, timeout_s=3, retries=1).open().close()
     assert env.MLFLOW_HTTP_REQUEST_MAX_RETRIES.get() == 1
     assert env.MLFLOW_HTTP_REQUEST_TIMEOUT.get() == 3
     assert env.MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR.get() == 0
@@ -85,13 +86,13 @@ def test_parent_child_metrics_artifacts_statuses(workspace):
     tr.log_artifact(child, plot, "plots")
     tr.log_text(child, "model: esnet\n", "config/resolved.yaml")
     tr.set_tags(child, {"checkpoint.sha256": "ab" * 32})
-    tr.log_params(child, {"batch_size": 4})
+    log_params(tr, child, {"batch_size": 4})
     tr.log_metrics(parent, {"kitti/d1_all": 0.031}, 0)
-    assert tr.latest_metrics(child)["epe"] == 498.0
-    assert tr.run_status(child) == "RUNNING"
+    assert latest_metrics(tr, child)["epe"] == 498.0
+    assert run_status(tr, child) == "RUNNING"
     tr.end_run(child, "FINISHED")
     tr.end_run(parent, "FAILED")
-    assert tr.run_status(child) == "FINISHED"
+    assert run_status(tr, child) == "FINISHED"
     found = tr.find_runs("esnet", tags={"stage": "train_sf"})
     assert [r.run_id for r in found] == [child]
     tr.close()
@@ -118,7 +119,7 @@ def test_parent_child_metrics_artifacts_statuses(workspace):
 def test_metrics_are_batched_and_cheap(workspace):
     tr = Tracker(workspace, flush_interval_s=3600)
     run = tr.start_pipeline_run("esnet", "p", {}, {})
-    client = tr._client()
+    client = tr.remote.client()
     calls: list[int] = []
     real_log_batch = client.log_batch
 
@@ -158,7 +159,7 @@ def test_resume_after_kill_logs_each_step_once(workspace):
     tr2 = Tracker(workspace)
     resumed = tr2.start_stage_run(parent, "esnet", "train", {}, {"lr": "0.1"}, resume_run_id=child)
     assert resumed == child
-    assert tr2.run_status(child) == "RUNNING"
+    assert run_status(tr2, child) == "RUNNING"
     for step in range(80, 150):  # the resumed stage re-runs steps 80..99 with identical values
         tr2.log_metrics(child, {"loss": float(step), "epe": step + 0.5}, step)
     tr2.end_run(child, "FINISHED")
@@ -178,7 +179,7 @@ def test_close_orphans_only_touches_running_runs(workspace):
     tr.close()
     tr = Tracker(workspace)
     assert tr.close_orphans([done, orphan]) == [orphan]
-    assert (tr.run_status(done), tr.run_status(orphan)) == ("FINISHED", "KILLED")
+    assert (run_status(tr, done), run_status(tr, orphan)) == ("FINISHED", "KILLED")
     tr.close()
 
 
@@ -188,7 +189,7 @@ def test_missing_resume_run_starts_a_new_one(workspace):
     parent = tr.start_pipeline_run("esnet", "p", {}, {})
     run = tr.start_stage_run(parent, "esnet", "train", {}, {}, resume_run_id="0123456789abcdef0123456789abcdef")
     assert run != "0123456789abcdef0123456789abcdef" and not run.startswith(PLACEHOLDER_PREFIX)
-    assert tr.run_status(run) == "RUNNING" and len(warnings) == 1
+    assert run_status(tr, run) == "RUNNING" and len(warnings) == 1
     tr.close()
 
 
@@ -222,7 +223,7 @@ def test_offline_is_fast_warns_once_and_spools(tmp_path):
     assert parent.startswith(PLACEHOLDER_PREFIX) and child.startswith(PLACEHOLDER_PREFIX)
     lines = (spool / "ops.jsonl").read_text().splitlines()
     assert [line.split('"op":"')[1].split('"')[0] for line in lines][:2] == ["create_run", "create_run"]
-    assert Tracker(ws, uri, warn=warnings.append).pending() == len(lines)
+    assert Tracker(ws, uri, warn=warnings.append).spool.pending() == len(lines)
 
 
 def test_sync_creates_runs_and_metrics_exactly_once(tmp_path, store_template):
@@ -234,13 +235,13 @@ def test_sync_creates_runs_and_metrics_exactly_once(tmp_path, store_template):
     report = tr.sync()
     assert (report.runs_created, report.metrics_sent, report.remaining, report.error) == (2, 200, 0, None)
     assert tr.sync().ops_replayed == 0
-    assert tr.online and tr.pending() == 0
+    assert tr.sender.online and tr.spool.pending() == 0
     # The placeholder the runner stored still names the run, e.g. as resume_run_id.
     real_child = tr.start_stage_run(parent, "esnet", "offline-stage", {}, {}, resume_run_id=child)
     assert not real_child.startswith(PLACEHOLDER_PREFIX)
     tr.end_run(child, "FINISHED")
     tr.close()
-    report = tracking.sync_workspace(ws, uri, warn=warnings.append)
+    report = sync_workspace(ws, uri, warn=warnings.append)
     assert report.ops_replayed == 0 and report.runs_created == 0
 
     client = MlflowClient(uri)
@@ -265,21 +266,21 @@ def test_interrupted_replay_resumes_without_duplicates(tmp_path, store_template,
     uri = tracking_uri(ws)
 
     # 1. The target fails after three records: the replay stops there and later continues from its cursor.
-    real_apply, calls = Tracker._apply, []
+    real_apply, calls = operations.apply, []
 
-    def flaky_apply(self, record, report, *, replay):
+    def flaky_apply(remote, record, report, *, replay):
         calls.append(record["op"])
         if len(calls) == 4:
             raise ConnectionError("store went away")
-        return real_apply(self, record, report, replay=replay)
+        return real_apply(remote, record, report, replay=replay)
 
-    monkeypatch.setattr(Tracker, "_apply", flaky_apply)
-    tr = Tracker(ws, uri, warn=warnings.append)  # replays on start, and fails part way
-    assert not tr.online and tr.pending() > 0
+    monkeypatch.setattr(operations, "apply", flaky_apply)
+    tr = Tracker(ws, uri, warn=warnings.append).open()  # replays on start, and fails part way
+    assert not tr.sender.online and tr.spool.pending() > 0
     report = tr.sync()
     assert report.remaining == 0 and report.runs_created == 2 and report.metrics_sent == 200
     tr.close()
-    monkeypatch.setattr(Tracker, "_apply", real_apply)
+    monkeypatch.setattr(operations, "apply", real_apply)
 
     # 2. A replay killed after MLflow got everything but before its cursor and map were saved: all again.
     spool = ws / "tracking" / "spool"
@@ -331,20 +332,20 @@ def test_offline_resume_uses_spooled_steps(tmp_path, store_template):
     tr.close()
     client = MlflowClient(tracking_uri(ws))
     assert history(client, real, "loss") == [(s, float(s)) for s in range(15)]
-    assert client.get_run(real).data.tags["mlflow.parentRunId"] == tr._resolve(parent)
+    assert client.get_run(real).data.tags["mlflow.parentRunId"] == tr.remote.resolve(parent)
 
 
 def test_outage_then_automatic_replay(workspace, monkeypatch):
     warnings: list[str] = []
     down = {"value": False}
-    real_apply = Tracker._apply
+    real_apply = operations.apply
 
-    def apply(self, record, report, *, replay):
+    def apply(remote, record, report, *, replay):
         if down["value"]:
             raise ConnectionError("connection refused")
-        return real_apply(self, record, report, replay=replay)
+        return real_apply(remote, record, report, replay=replay)
 
-    monkeypatch.setattr(Tracker, "_apply", apply)
+    monkeypatch.setattr(operations, "apply", apply)
     tr = Tracker(workspace, warn=warnings.append, flush_interval_s=0.1, retry_after_s=0.3)
     parent = tr.start_pipeline_run("esnet", "p", {}, {})
     down["value"] = True
@@ -353,26 +354,26 @@ def test_outage_then_automatic_replay(workspace, monkeypatch):
     for step in range(30):
         tr.log_metrics(child, {"loss": float(step)}, step)
     time.sleep(0.5)  # the retry fails too: still one warning for this outage
-    assert len(warnings) == 1 and not tr.online
+    assert len(warnings) == 1 and not tr.sender.online
     down["value"] = False
     deadline = time.monotonic() + 10
-    while not tr.online and time.monotonic() < deadline:
+    while not tr.sender.online and time.monotonic() < deadline:
         time.sleep(0.05)
-    assert tr.online and tr.pending() == 0
+    assert tr.sender.online and tr.spool.pending() == 0
     assert len(warnings) == 2 and "reconnected" in warnings[1]
     tr.log_metrics(child, {"loss": 30.0}, 30)
     tr.end_run(child, "FINISHED")
     tr.end_run(parent, "FINISHED")
     tr.close()
     client = MlflowClient(tracking_uri(workspace))
-    real = tr._resolve(child)
+    real = tr.remote.resolve(child)
     assert history(client, real, "loss") == [(s, float(s)) for s in range(31)]
     assert client.get_run(real).data.tags["mlflow.parentRunId"] == parent
     assert client.get_run(real).info.status == "FINISHED"
 
 
 def test_torn_spool_line_costs_only_that_record(tmp_path):
-    spool = tracking._Spool(tmp_path / "spool")
+    spool = Spool(tmp_path / "spool")
     spool.append({"op": "tags", "run": "a", "tags": {}})
     with open(spool.ops, "ab") as f:
         f.write(b'{"op":"ta')  # a writer killed mid-line
@@ -430,7 +431,7 @@ def test_replay_drops_records_that_can_never_succeed(tmp_path, store_template):
     ws, warnings = tmp_path / "ws", []
     tr = Tracker(ws, closed_port_uri(), warn=warnings.append)
     run = tr.start_pipeline_run("esnet", "p", {}, {"lr": "0.1"})
-    tr.log_params(run, {"lr": "0.2"})  # MLflow refuses to change a logged param
+    log_params(tr, run, {"lr": "0.2"})  # MLflow refuses to change a logged param
     gone = ws / "gone.png"
     gone.write_bytes(b"x")
     tr.log_artifact(run, gone)

@@ -12,6 +12,7 @@ import re
 import shutil
 import subprocess
 import sys
+from contextlib import closing
 from pathlib import Path
 
 import pytest
@@ -186,7 +187,7 @@ def test_existing_experiment_without_the_kind_gets_it(workspace):
     client = MlflowClient(tracking_uri(workspace))
     old = client.create_experiment("older")
     theirs = client.create_experiment("theirs", tags={EXPERIMENT_KIND_TAG: "genai_development"})
-    with Tracker(workspace) as tr:
+    with closing(Tracker(workspace)) as tr:
         for name in ("older", "theirs"):
             tr.end_run(tr.start_pipeline_run(name, "p", {}, {}), "FINISHED")
     assert client.get_experiment(old).tags[EXPERIMENT_KIND_TAG] == EXPERIMENT_KIND
@@ -198,10 +199,10 @@ def test_users_http_settings_are_kept(workspace, monkeypatch):
 
     monkeypatch.setenv("MLFLOW_HTTP_REQUEST_TIMEOUT", "42")
     monkeypatch.delenv("MLFLOW_HTTP_REQUEST_MAX_RETRIES", raising=False)
-    Tracker(workspace, timeout_s=3, retries=2).close()
+    Tracker(workspace, timeout_s=3, retries=2).open().close()
     assert env.MLFLOW_HTTP_REQUEST_TIMEOUT.get() == 42  # the user's
     assert env.MLFLOW_HTTP_REQUEST_MAX_RETRIES.get() == 2  # ours, where the user set none
-    Tracker(workspace, timeout_s=3, retries=1).close()
+    Tracker(workspace, timeout_s=3, retries=1).open().close()
     assert env.MLFLOW_HTTP_REQUEST_MAX_RETRIES.get() == 1  # a default we set may change
 
 
@@ -230,7 +231,7 @@ def test_dataset_inputs_replay_after_an_outage(tmp_path, template, monkeypatch):
     offline_inputs(ws)
     assert '"op":"inputs"' in (ws / "tracking" / "spool" / "ops.jsonl").read_text()
     workspace_from(template, ws)
-    with Tracker(ws) as tr:
+    with closing(Tracker(ws)) as tr:
         report = tr.sync()
     assert report.remaining == 0 and report.ops_dropped == 0
     client = MlflowClient(tracking_uri(ws))
@@ -269,7 +270,7 @@ def test_truncated_store_gives_one_clear_line(tmp_path, template, monkeypatch):
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
     ws = workspace_from(template, tmp_path / "ws")
     db = (ws / "mlflow.db").resolve()
-    with Tracker(ws) as tr:  # a store in use, then damaged
+    with closing(Tracker(ws)) as tr:  # a store in use, then damaged
         tr.end_run(tr.start_pipeline_run("esnet", "before", {}, {}), "FINISHED")
     truncate(db)
 

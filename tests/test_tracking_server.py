@@ -176,7 +176,7 @@ def test_server_killed_mid_run_then_sync(server, tmp_path, monkeypatch):
     assert outage_s < 10, outage_s
     assert evaluate.startswith(PLACEHOLDER_PREFIX)
     assert [w for w in warnings if "unreachable" in w] == warnings[:1] and len(warnings) == 1
-    assert tr.pending() > 0
+    assert tr.spool.pending() > 0
 
     server.start()
     report = tr.sync()
