@@ -31,7 +31,7 @@ class Progress:
     """`with Progress(total, desc) as p: ... p.update(); p.set_postfix(loss=0.4)`.
 
     On a terminal: a tqdm bar. Off one: `desc: 1200/4000 (30 %), 6.7 it/s, loss 0.412, ETA 7m00s` every `every`
-    seconds and once at the end. `enabled=False` prints nothing.
+    seconds, and once at the end of a job that lasted that long. `enabled=False` prints nothing.
     """
 
     def __init__(
@@ -86,9 +86,11 @@ class Progress:
 
     def close(self) -> None:
         self._bar.close()
-        if self._lines and self.n > self._start_n:
+        # A closing line only for a job long enough to have been due one: short jobs (a quick data check before a
+        # one-line error) stay silent.
+        if self._lines and self.n > self._start_n and time.perf_counter() - self._start >= self.every:
             self._line()
-            self._lines = False
+        self._lines = False
 
     def __enter__(self) -> Progress:
         return self

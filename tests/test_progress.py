@@ -28,8 +28,7 @@ def test_lines_are_spaced_by_the_interval_and_disabled_progress_prints_nothing()
     with Progress(1000, "x", every=3600, stream=out) as bar:
         for _ in range(1000):
             bar.update()
-    assert out.getvalue().splitlines() == [out.getvalue().splitlines()[-1]]  # only the closing line
-    assert "done in" in out.getvalue()
+    assert out.getvalue() == ""  # a job shorter than the interval prints nothing, not even at its end
     quiet = io.StringIO()
     with Progress(5, "x", every=0, stream=quiet, enabled=False) as bar:
         bar.update(5)
@@ -63,6 +62,7 @@ def test_world_generation_and_data_checks_report_progress(tmp_path, monkeypatch)
     from orchestrator.data import scan
 
     log = tmp_path / "stderr.log"
+    monkeypatch.setenv("ESNET_PROGRESS_EVERY", "0")
     with open(log, "w") as f:
         monkeypatch.setattr(sys, "stderr", f)
         generate("sceneflow", tmp_path / "sf", pairs=3, size=(128, 64), test_pairs=2, workers=1, progress=True)

@@ -143,12 +143,12 @@ def test_ui_binds_to_loopback_by_default(tmp_path, monkeypatch):
     [host] = [p for p in main.commands["ui"].params if p.name == "host"]
     assert host.default == "127.0.0.1"
     started = []
-    monkeypatch.setattr(os, "execvp", lambda file, args: started.append(args))
-    monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://tracking.invalid:5000")  # no SQLite store to create first
+    monkeypatch.setattr(os, "execv", lambda file, args: started.append(args))
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
     result = CliRunner().invoke(main, ["ui", "--workspace", str(tmp_path / "ws"), "--port", "5999"])
     assert result.exit_code == 0, result.output
     [cmd] = started
-    assert cmd[:2] == ["mlflow", "ui"] and cmd[cmd.index("--host") + 1] == "127.0.0.1"
+    assert cmd[1:4] == ["-m", "mlflow", "ui"] and cmd[cmd.index("--host") + 1] == "127.0.0.1"
 
 
 def test_nothing_in_the_product_binds_every_interface():
