@@ -12,8 +12,10 @@ from esnet.allocator import retain_freed_memory
 _PROBE = """
 import resource, sys, torch
 from esnet.allocator import retain_freed_memory
-if sys.argv[1] == "retain":
+if sys.argv[1] in ("retain", "retain twice"):
     assert retain_freed_memory()
+if sys.argv[1] == "retain twice":
+    assert retain_freed_memory()  # a second call (another stage, a benchmark) must not undo the first
 for _ in range(20):
     torch.ones(1 << 24)
 before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
@@ -37,5 +39,8 @@ def test_retained_memory_is_reused_without_page_faults():
     assert _faults("retain") < pages // 4  # kept: not one round's worth
 
 
-def test_idempotent():
-    assert retain_freed_memory() == retain_freed_memory()
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc malloc only")
+def test_calling_it_again_keeps_the_memory_retained():
+    if not retain_freed_memory():
+        pytest.skip("not glibc")
+    assert _faults("retain twice") < (1 << 26) // 4096 // 4

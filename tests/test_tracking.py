@@ -338,10 +338,12 @@ def test_offline_resume_uses_spooled_steps(tmp_path, store_template):
 def test_outage_then_automatic_replay(workspace, monkeypatch):
     warnings: list[str] = []
     down = {"value": False}
+    retries = {"failed": 0}
     real_apply = operations.apply
 
     def apply(remote, record, report, *, replay):
         if down["value"]:
+            retries["failed"] += replay
             raise ConnectionError("connection refused")
         return real_apply(remote, record, report, replay=replay)
 
@@ -353,8 +355,11 @@ def test_outage_then_automatic_replay(workspace, monkeypatch):
     assert child.startswith(PLACEHOLDER_PREFIX)
     for step in range(30):
         tr.log_metrics(child, {"loss": float(step)}, step)
-    time.sleep(0.5)  # the retry fails too: still one warning for this outage
-    assert len(warnings) == 1 and not tr.sender.online
+    deadline = time.monotonic() + 10
+    while not retries["failed"] and time.monotonic() < deadline:  # wait for a retry, however slow the machine
+        time.sleep(0.05)
+    assert retries["failed"], "no replay was attempted during the outage"
+    assert len(warnings) == 1 and not tr.sender.online  # the retry failed too: still one warning for this outage
     down["value"] = False
     deadline = time.monotonic() + 10
     while not tr.sender.online and time.monotonic() < deadline:
