@@ -14,8 +14,9 @@ from pathlib import Path
 
 import click
 
+from esnet.data.kinds import DATASET_KINDS, SYNTHETIC_KINDS
+from esnet.errors import CheckpointLoadError, DataError
 from orchestrator import __version__
-from orchestrator.spec import DATASET_KINDS
 
 EXIT_FAILED, EXIT_BAD_INPUT, EXIT_BUSY, EXIT_STOPPED = 1, 2, 3, 130
 
@@ -26,14 +27,10 @@ def _fail(code: int, message: str) -> None:
 
 
 def _bad_input_types() -> tuple[type, ...]:
-    """Exception types that mean bad input; only from modules already imported (nothing imports torch here)."""
+    """Exception types that mean bad input (esnet.errors imports nothing heavy: no torch here)."""
     from .spec import SpecError
 
-    types: list[type] = [SpecError]
-    for module, name in (("esnet.data.io", "DataError"), ("esnet.models.checkpoint", "CheckpointLoadError")):
-        if module in sys.modules:
-            types.append(getattr(sys.modules[module], name))
-    return tuple(types)
+    return (SpecError, DataError, CheckpointLoadError)
 
 
 def handles_errors(fn):
@@ -491,7 +488,7 @@ def data():
 
 
 @data.command()
-@click.argument("kind", type=click.Choice(["sceneflow", "drivingstereo", "kitti2015"]))
+@click.argument("kind", type=click.Choice(SYNTHETIC_KINDS))
 @click.argument("out", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--pairs", type=click.IntRange(1, 100_000), default=200, show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sys
 import threading
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -10,6 +9,7 @@ from pathlib import Path
 
 from stages.config import DataRef, ModelConfig, StageConfig
 
+from .console import warn
 from .data import Datasets
 from .spec import PipelineSpec
 from .store import StageDir
@@ -28,10 +28,6 @@ class StopFlag:
 
     def is_set(self) -> bool:
         return self._event.is_set()
-
-
-def warn(message: str) -> None:
-    print(f"warning: {message}", file=sys.stderr, flush=True)
 
 
 @dataclass

@@ -62,7 +62,7 @@ def require_ground_truth(spec, datasets: Datasets) -> None:
     """Before anything runs: a stage that scores against ground truth (`data` of train, finetune and evaluate;
     any `val`) on a real dataset that has none (e.g. a `pairs` folder without disparity/) is a SpecError at that
     stage. Splits known to lack it (kitti2015 test) are refused by the spec already; synthetic worlds have it."""
-    from stages.kinds_config import NEEDS_GROUND_TRUTH
+    from stages.traits import NEEDS_GROUND_TRUTH
 
     from .spec import SpecError
 
@@ -126,7 +126,7 @@ def check_real_data(specs, workspace: Workspace, out=None) -> list[tuple[Path, d
     A split whose fingerprint (Datasets.identity) was checked before in this workspace is not loaded again.
     Returns the (cache path, result) pairs to record once the workspace exists (`record_checks`).
     """
-    from .context import warn
+    from .console import warn
 
     policies: dict[tuple, list[str]] = {}
     specs_of: dict[tuple, tuple] = {}

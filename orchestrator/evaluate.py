@@ -9,13 +9,12 @@ import torch
 
 from esnet.allocator import retain_freed_memory
 from esnet.data import DataError, build_dataset, normalize, read_image, write_disparity_png, write_pfm
+from esnet.data.kinds import DATASET_KINDS
 from esnet.metrics import DisparityMetrics
 from esnet.models import load_model, predict
 from esnet.progress import Progress
 from esnet.protocols import AUTHORS_KINDS, AuthorsMetrics
 from stages.evaluation import predictions, score, sgbm_predictions, visualize_pair
-
-from .spec import DATASET_KINDS
 
 
 def parse_data(text: str) -> tuple[str, Path, str | None]:

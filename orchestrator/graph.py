@@ -14,7 +14,7 @@ import hashlib
 import json
 from collections.abc import Callable
 
-from esnet.data.synthetic.layouts import GENERATOR_VERSION as SYNTHETIC_GENERATOR_VERSION
+from esnet.data.kinds import GENERATOR_VERSION as SYNTHETIC_GENERATOR_VERSION
 
 from .spec import DatasetSpec, PipelineSpec, order_stages
 

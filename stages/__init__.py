@@ -4,6 +4,7 @@ The kinds (and torch with them) are imported on first use of `get_kind`, so tool
 plan a pipeline start fast.
 """
 
-from .base import REGISTRY, StageContext, StageKind, StageResult, StageStopped, get_kind, register
+from .base import StageContext, StageKind, StageResult, StageStopped
+from .registry import get_kind
 
-__all__ = ["REGISTRY", "StageContext", "StageKind", "StageResult", "StageStopped", "get_kind", "register"]
+__all__ = ["StageContext", "StageKind", "StageResult", "StageStopped", "get_kind"]

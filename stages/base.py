@@ -1,7 +1,8 @@
-"""The stage contract: a registry of stage kinds, the context a stage runs in, and the result it returns.
+"""The stage contract: what a stage kind is, the context a stage runs in, and the result it returns.
 
-A stage kind declares a typed config and a `run(context) -> StageResult`. The orchestrator builds the context
-(tracking, atomic files, locks); `stages.local.LocalContext` is a small in-memory one for tests and scripts.
+A stage kind declares a typed config and a `run(context) -> StageResult` (stages.registry lists the kinds).
+The orchestrator builds the context (tracking, atomic files, locks); `stages.local.LocalContext` is a small
+in-memory one for tests and scripts.
 Nothing here imports mlflow or the orchestrator.
 """
 
@@ -63,23 +64,7 @@ class StageContext(Protocol):
 class StageKind(Protocol):
     name: ClassVar[str]
     Config: ClassVar[type[StageConfig]]
-    trains: ClassVar[bool]  # produces weights (and so a checkpoint the next stage can start from)
+    trains: bool  # produces weights (and so a checkpoint the next stage can start from): stages.traits.TRAINS
 
     def run(self, ctx: StageContext) -> StageResult: ...
 
-
-REGISTRY: dict[str, StageKind] = {}
-
-
-def register(kind_cls: type) -> type:
-    """Class decorator: make a stage kind available by its `name`."""
-    REGISTRY[kind_cls.name] = kind_cls()
-    return kind_cls
-
-
-def get_kind(name: str) -> StageKind:
-    from . import kinds  # noqa: F401  (registers the kinds on first use)
-
-    if name not in REGISTRY:
-        raise ValueError(f"unknown stage kind {name!r}: expected one of {', '.join(sorted(REGISTRY))}")
-    return REGISTRY[name]

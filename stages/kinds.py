@@ -1,4 +1,4 @@
-"""The five stage kinds. Each is a config (stages.kinds_config) plus a `run(context)`."""
+"""The five stage kinds. Each is a config (stages.kinds_config) plus a `run(context)`; stages.registry lists them."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from esnet.losses import UnsupervisedLossConfig, mask_loss, occlusion_from_dispa
 from esnet.models import build_model, load_model
 from esnet.progress import Progress
 
-from .base import StageContext, StageResult, StageStopped, register
+from .base import StageContext, StageResult, StageStopped
 from .evaluation import predictions, score, sgbm_predictions, visualize_pair
 from .kinds_config import (
     BenchmarkConfig,
@@ -24,15 +24,28 @@ from .kinds_config import (
 )
 from .runtime import set_up
 from .training import run_training
+from .traits import NEEDS_GROUND_TRUTH, TRAINS
 
 
-@register
-class Train:
+class _Kind:
+    """What every kind reads from stages.traits by its name."""
+
+    name: str
+
+    @property
+    def trains(self) -> bool:
+        return self.name in TRAINS
+
+    @property
+    def needs_ground_truth(self) -> bool:
+        return self.name in NEEDS_GROUND_TRUTH
+
+
+class Train(_Kind):
     """Supervised multi-round training (multi-scale smooth L1, per-round weights)."""
 
     name = "train"
     Config = TrainConfig
-    trains = True
 
     def run(self, ctx: StageContext) -> StageResult:
         cfg = ctx.config
@@ -51,7 +64,9 @@ class Train:
             m = mask_loss(out.mask_logits, occluded, known)
             return res.total + cfg.mask_loss * m, {**res.terms, "mask_bce": m.detach()}
 
-        return run_training(ctx, cfg.resolved_rounds(), cfg.resolved_lr(), loss_fn, needs_ground_truth=True)
+        return run_training(
+            ctx, cfg.resolved_rounds(), cfg.resolved_lr(), loss_fn, needs_ground_truth=self.needs_ground_truth
+        )
 
 
 def _occlusion(batch: dict) -> tuple[torch.Tensor | None, torch.Tensor | None]:
@@ -65,7 +80,6 @@ def _occlusion(batch: dict) -> tuple[torch.Tensor | None, torch.Tensor | None]:
     return occlusion_from_disparity(torch.where(valid, batch["disparity"], 0)), valid
 
 
-@register
 class Finetune(Train):
     """`train` with the KITTI preset's defaults."""
 
@@ -73,13 +87,11 @@ class Finetune(Train):
     Config = FinetuneConfig
 
 
-@register
-class Pretrain:
+class Pretrain(_Kind):
     """Unsupervised photometric pre-training: SSIM + L1 reconstruction of the left view, edge-aware smoothness."""
 
     name = "pretrain"
     Config = PretrainConfig
-    trains = True
 
     def run(self, ctx: StageContext) -> StageResult:
         cfg = ctx.config
@@ -89,7 +101,7 @@ class Pretrain:
             res = unsupervised_loss(out.disparities, batch["left_img"], batch["right_img"], loss_cfg)
             return res.total, res.terms
 
-        return run_training(ctx, [cfg.as_round()], cfg.lr, loss_fn, needs_ground_truth=False)
+        return run_training(ctx, [cfg.as_round()], cfg.lr, loss_fn, needs_ground_truth=self.needs_ground_truth)
 
 
 def _model_for(ctx: StageContext, device: torch.device):
@@ -98,14 +110,12 @@ def _model_for(ctx: StageContext, device: torch.device):
     return build_model(ctx.model.arch, ctx.model.width, ctx.model.max_disp).to(device)
 
 
-@register
-class Evaluate:
+class Evaluate(_Kind):
     """KITTI-devkit metrics over a dataset split, a few visualisations, and ESNet-M's mask quality; of the
     stage's network, or (`method: sgbm`) of OpenCV's StereoSGBM, scored the same way."""
 
     name = "evaluate"
     Config = EvaluateConfig
-    trains = False
 
     def run(self, ctx: StageContext) -> StageResult:
         cfg: EvaluateConfig = ctx.config
@@ -137,13 +147,11 @@ class Evaluate:
         return StageResult(None, metrics, time.perf_counter() - started, artifacts)
 
 
-@register
-class Benchmark:
+class Benchmark(_Kind):
     """Inference time (median after warm-up), FLOPs and peak memory of the stage's model at a given size."""
 
     name = "benchmark"
     Config = BenchmarkConfig
-    trains = False
 
     def run(self, ctx: StageContext) -> StageResult:
         cfg: BenchmarkConfig = ctx.config

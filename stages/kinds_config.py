@@ -8,6 +8,7 @@ from pydantic import Field, field_validator, model_validator
 
 from .config import Crop, DataRef, LRRule, Round, StageConfig, Strict, _data_ref
 from .schedule import PRESET_FIELDS, PRESETS, preset_lr, preset_rounds
+from .traits import STAGE_KINDS
 
 Ref = Annotated[DataRef, Field(description="`name` or `name:split` of a pipeline dataset")]
 
@@ -78,7 +79,7 @@ class _Optimisation(_DataFields):
 class TrainConfig(_Optimisation):
     """Supervised multi-round training: `preset` (optionally bounded by `iterations_per_round`) or `rounds`."""
 
-    preset: Literal["sceneflow", "drivingstereo", "kitti", "quick"] | None = None
+    preset: Literal[tuple(PRESETS)] | None = None  # noqa: F821 - the names of stages.schedule.PRESETS
     rounds: list[Round] | None = None
     iterations_per_round: Annotated[int, Field(gt=0)] | None = None
     lr: Annotated[float, Field(gt=0, le=1)] | None = None
@@ -254,15 +255,7 @@ class BenchmarkConfig(StageConfig):
         return size
 
 
-# kind -> config model; the registry in stages.base maps the same names to runnable kinds.
-KIND_CONFIGS: dict[str, type[StageConfig]] = {
-    "pretrain": PretrainConfig,
-    "train": TrainConfig,
-    "finetune": FinetuneConfig,
-    "evaluate": EvaluateConfig,
-    "benchmark": BenchmarkConfig,
-}
-# Kinds whose `data` must carry ground truth (pretrain needs none; its `val` is optional).
-NEEDS_GROUND_TRUTH = {"train", "finetune", "evaluate"}
-# Kinds that produce weights a downstream stage can start from.
-TRAINS = {"pretrain", "train", "finetune"}
+# kind (stages.traits.STAGE_KINDS, in its order) -> config model; stages.registry maps the names to runnable kinds.
+KIND_CONFIGS: dict[str, type[StageConfig]] = dict(
+    zip(STAGE_KINDS, (PretrainConfig, TrainConfig, FinetuneConfig, EvaluateConfig, BenchmarkConfig), strict=True)
+)

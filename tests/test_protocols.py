@@ -346,7 +346,7 @@ def test_cli_evaluate_protocol_authors(tmp_path, kitti_root):
 
 def test_evaluate_stage_logs_authors_metrics_under_the_usual_names(tmp_path, kitti_root):
     from esnet.data import KITTI2015
-    from stages.base import get_kind
+    from stages import get_kind
     from stages.config import ModelConfig
     from stages.local import LocalContext
 

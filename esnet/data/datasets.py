@@ -30,6 +30,7 @@ import numpy as np
 from torch.utils.data import Dataset
 
 from esnet.data.io import DataError, read_disparity_png, read_image, read_mask_png, read_pfm
+from esnet.data.kinds import DATASET_KINDS, SPLITS
 
 __all__ = [
     "DATASET_KINDS",
@@ -239,7 +240,7 @@ class SceneFlow(StereoDataset):
     name = "sceneflow"
 
     def __init__(self, root: str | os.PathLike, split: str = "train", pass_: str = "finalpass") -> None:
-        _check_choice("split", split, ("train", "test"))
+        _check_choice("split", split, SPLITS[self.name])
         _check_choice("pass_", pass_, ("finalpass", "cleanpass"))
         self.split, self.pass_ = split, pass_
         frames = f"frames_{pass_}"
@@ -311,7 +312,7 @@ class DrivingStereo(StereoDataset):
     name = "drivingstereo"
 
     def __init__(self, root: str | os.PathLike, split: str = "train", resolution: str = "half") -> None:
-        _check_choice("split", split, ("train", "test"))
+        _check_choice("split", split, SPLITS[self.name])
         _check_choice("resolution", resolution, ("half", "full"))
         self.split, self.resolution = split, resolution
         self.scale = 256.0 if resolution == "half" else 128.0
@@ -364,7 +365,7 @@ class KITTI2015(StereoDataset):
     _SOURCES = {"disparity": "disp_occ_0", "valid_noc": "disp_noc_0", "fg": "obj_map", "occlusion": "occlusion_0"}
 
     def __init__(self, root: str | os.PathLike, split: str = "train") -> None:
-        _check_choice("split", split, ("train", "val", "all", "test"))
+        _check_choice("split", split, SPLITS[self.name])
         self.split = split
         self.part = "testing" if split == "test" else "training"
         self.layout = (
@@ -419,7 +420,7 @@ class Middlebury2014(StereoDataset):
     layout = "expected <root>/<scene>/im0.png, <root>/<scene>/im1.png and <root>/<scene>/disp0.pfm"
 
     def __init__(self, root: str | os.PathLike, split: str | None = None) -> None:
-        if split not in (None, "all"):
+        if split is not None and split not in SPLITS[self.name]:
             raise ValueError(f"Middlebury2014 has no splits (use split=None or 'all'), got {split!r}")
         super().__init__(root, {})
 
@@ -464,7 +465,7 @@ class Pairs(StereoDataset):
     _DISPARITY_SUFFIXES = (".pfm", ".png")
 
     def __init__(self, root: str | os.PathLike, split: str | None = None) -> None:
-        if split not in (None, "all"):
+        if split is not None and split not in SPLITS[self.name]:
             raise ValueError(f"pairs has one split, 'all' (got {split!r}); put held-out pairs in a folder of their own")
         super().__init__(root, {})
 
@@ -535,14 +536,11 @@ class Pairs(StereoDataset):
 
 # --------------------------------------------------------------------------------------------- factory
 
+# The reader of each kind of esnet.data.kinds, in its order.
 _KINDS: dict[str, type[StereoDataset]] = {
-    "sceneflow": SceneFlow,
-    "drivingstereo": DrivingStereo,
-    "kitti2015": KITTI2015,
-    "middlebury2014": Middlebury2014,
-    "pairs": Pairs,
+    cls.name: cls for cls in (SceneFlow, DrivingStereo, KITTI2015, Middlebury2014, Pairs)
 }
-DATASET_KINDS: tuple[str, ...] = tuple(_KINDS)
+assert tuple(_KINDS) == DATASET_KINDS, "esnet.data.kinds and the readers here list different kinds"
 
 
 def build_dataset(kind: str, root: str | os.PathLike, split: str | None = None, **options) -> StereoDataset:

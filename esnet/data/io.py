@@ -15,6 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from esnet.errors import DataError
 from esnet.fileio import atomic_write_bytes
 
 __all__ = [
@@ -35,10 +36,6 @@ _MAX_PFM_DIM = 1 << 16
 _PFM_HEADER = re.compile(rb"\A\s*(P[Ff])\s+(\S+)\s+(\S+)\s+(\S+)\s")
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_IEND = b"IEND\xaeB`\x82"
-
-
-class DataError(Exception):
-    """A data file or dataset root is missing, malformed or inconsistent; the message names the path."""
 
 
 # --------------------------------------------------------------------------------------------- helpers

@@ -13,16 +13,13 @@ from typing import Any
 
 import torch
 
+from esnet.errors import CheckpointLoadError
 from esnet.fileio import atomic_write_bytes
 
 from .network import StereoNet
 
 FORMAT = "esnet-model"
 FORMAT_VERSION = 1
-
-
-class CheckpointLoadError(ValueError):
-    """The file is not a loadable, safe model checkpoint; the message names the path and the reason."""
 
 
 def model_state(model: StereoNet, **meta: Any) -> dict:

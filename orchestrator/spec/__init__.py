@@ -3,25 +3,22 @@
 
 Layers, each importing only the ones above it:
 - `source`: the YAML front end (marked values, `Location`, `SpecError`, `extends`, `${VAR}`), no schema;
-- `schema`: the dataset kinds, the pydantic models of the document and the validated `PipelineSpec`,
+- `schema`: the pydantic models of the document and the validated `PipelineSpec`,
   `DatasetSpec`, `StageSpec`;
 - `paths`: schema paths in the marked tree (allowed keys, pydantic errors at their place, `--set` overrides);
 - `checks`: cross-checks of datasets and stages, data refs, `from:` / `from_checkpoint:`, `from:` edges;
 - `load`: `load_pipeline`, in that order, and the default schedule label.
 """
 
+from esnet.data.kinds import DATASET_KINDS, NO_GROUND_TRUTH, SCHEDULE_TAGS, SPLITS, SYNTHETIC_KINDS  # their home
+
 from .checks import order_stages
 from .load import load_pipeline, schedule_label
 from .schema import (
-    DATASET_KINDS,
     DEFAULT_EXPERIMENT,
     EXTENSION_PREFIX,
     MAX_SEED,
-    NO_GROUND_TRUTH,
-    SCHEDULE_TAGS,
-    SPLITS,
     STAGE_KEYS,
-    SYNTHETIC_KINDS,
     TOP_KEYS,
     DatasetSpec,
     PipelineSpec,

@@ -12,14 +12,16 @@ from pathlib import Path
 from typing import Any
 
 from pydantic import ValidationError
+from stages.traits import NEEDS_GROUND_TRUTH, TRAINS
 
+from esnet.data.kinds import NO_GROUND_TRUTH, SYNTHETIC_KINDS
 from stages.config import DataRef, check_name
-from stages.kinds_config import KIND_CONFIGS, NEEDS_GROUND_TRUTH, TRAINS
+from stages.kinds_config import KIND_CONFIGS
 from stages.schedule import ADAPTATION_FIELDS
 
 from ..store import sha256_file
 from .paths import _pydantic_error
-from .schema import NO_GROUND_TRUTH, STAGE_KEYS, SYNTHETIC_KINDS, DatasetSpec, StageSpec, _DatasetModel
+from .schema import STAGE_KEYS, DatasetSpec, StageSpec, _DatasetModel
 from .source import Location, SpecError, _Node, _short, did_you_mean
 
 

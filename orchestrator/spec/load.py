@@ -13,12 +13,13 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
+from esnet.data.kinds import SCHEDULE_TAGS
+
 from .checks import _check_name, _dataset, _stage, order_stages
 from .paths import _apply_override, _pydantic_error, _unknown_key
 from .schema import (
     DEFAULT_EXPERIMENT,
     EXTENSION_PREFIX,
-    SCHEDULE_TAGS,
     TOP_KEYS,
     DatasetSpec,
     PipelineSpec,

@@ -14,27 +14,14 @@ from typing import Annotated, Any, Literal
 
 from pydantic import Field, field_validator
 
+from esnet.data.kinds import DATASET_KINDS, SPLITS
 from stages.config import DataRef, ModelConfig, Runtime, StageConfig, Strict
-from stages.kinds_config import TRAINS
+from stages.traits import TRAINS
 
 from .source import Location, SpecError
 
 MAX_SEED = 2**32 - 1  # numpy's seed range
 
-# kind -> splits; the first is what a ref without a split (`name`) reads, as esnet.data.datasets does. The one
-# list of dataset kinds above esnet (which imports torch): the schema, the CLI and `orchestrate evaluate` read it.
-SPLITS: dict[str, tuple[str, ...]] = {
-    "sceneflow": ("train", "test"),
-    "drivingstereo": ("train", "test"),
-    "kitti2015": ("train", "val", "all", "test"),
-    "middlebury2014": ("all",),
-    "pairs": ("all",),  # a user's own left/ right/ [disparity/] folder
-}
-DATASET_KINDS = tuple(SPLITS)
-SYNTHETIC_KINDS = ("sceneflow", "drivingstereo", "kitti2015")
-# Splits known to lack ground truth; a `pairs` folder has it only with a disparity/ folder (checked on the data).
-NO_GROUND_TRUTH = {("kitti2015", "test")}
-SCHEDULE_TAGS = {"sceneflow": "SF", "drivingstereo": "DS", "kitti2015": "K", "middlebury2014": "MB", "pairs": "P"}
 TOP_KEYS = ("name", "experiment", "seed", "schedule", "model", "runtime", "tracking", "datasets", "stages", "extends")
 DEFAULT_EXPERIMENT = "esnet"  # when neither the pipeline nor $MLFLOW_EXPERIMENT_NAME names one
 STAGE_KEYS = ("kind", "from", "from_checkpoint")

@@ -48,8 +48,9 @@ builders), ``pairs`` (camera model, ground-truth masks, ``make_pair``), ``layout
 layout, the manifest) and ``pool`` (parallel generation, ``generate``).
 """
 
-from esnet.data.synthetic.layouts import GENERATOR_VERSION
-from esnet.data.synthetic.pairs import DEFAULT_SIZES, KINDS, make_pair
+from esnet.data.kinds import DEFAULT_SIZES, GENERATOR_VERSION
+from esnet.data.kinds import SYNTHETIC_KINDS as KINDS
+from esnet.data.synthetic.pairs import make_pair
 from esnet.data.synthetic.pool import generate
 
 __all__ = ["DEFAULT_SIZES", "GENERATOR_VERSION", "KINDS", "generate", "make_pair"]

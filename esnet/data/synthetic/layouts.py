@@ -13,16 +13,16 @@ import cv2
 import numpy as np
 
 from esnet.data.io import write_disparity_png, write_image, write_mask_png, write_pfm
+from esnet.data.kinds import SPLITS
 from esnet.data.synthetic.pairs import make_pair
 
-# Bump when the same parameters render different pairs: it enters every synthetic world's identity (the
-# orchestrator's stage keys), so stages trained on an older world are not reused. 2: dead-leaves textures.
-GENERATOR_VERSION = "2"
 # Top-level folders each kind writes under root (cleared when regenerating over an earlier synthetic run).
 _TOP_LEVEL = {
     "sceneflow": ("FlyingThings3D", "Monkaa", "Driving"),
     "drivingstereo": tuple(
-        f"{s}-{p}" for s in ("train", "test") for p in ("left-image", "right-image", "disparity-map", "occlusion-map")
+        f"{s}-{p}"
+        for s in SPLITS["drivingstereo"]
+        for p in ("left-image", "right-image", "disparity-map", "occlusion-map")
     ),
     "kitti2015": ("training", "testing"),
 }

@@ -8,17 +8,11 @@ import zlib
 import cv2
 import numpy as np
 
+from esnet.data.kinds import DEFAULT_SIZES
+from esnet.data.kinds import SYNTHETIC_KINDS as KINDS
 from esnet.data.synthetic.rendering import _lookup, _prepare, _render, _Surface, _table
 from esnet.data.synthetic.scenes import _flying_scene, _road_scene
 from esnet.data.synthetic.textures import _uniform01, _white
-
-KINDS = ("sceneflow", "drivingstereo", "kitti2015")
-# (W, H) of the real datasets; DrivingStereo at half resolution (its uint16 / 256 maps).
-DEFAULT_SIZES: dict[str, tuple[int, int]] = {
-    "sceneflow": (960, 540),
-    "drivingstereo": (881, 400),
-    "kitti2015": (1242, 375),
-}
 
 _F32 = np.float32
 

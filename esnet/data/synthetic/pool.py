@@ -12,8 +12,9 @@ from pathlib import Path
 
 import cv2
 
+from esnet.data.kinds import DEFAULT_SIZES, GENERATOR_VERSION
+from esnet.data.kinds import SYNTHETIC_KINDS as KINDS
 from esnet.data.synthetic.layouts import (
-    GENERATOR_VERSION,
     _clear,
     _drivingstereo_tasks,
     _kitti_tasks,
@@ -22,7 +23,6 @@ from esnet.data.synthetic.layouts import (
     _Task,
     _write_manifest,
 )
-from esnet.data.synthetic.pairs import DEFAULT_SIZES, KINDS
 from esnet.progress import Progress
 
 # Worker processes are fresh interpreters started with subprocess, not multiprocessing: fork deadlocks in
