@@ -17,6 +17,7 @@ import click
 from esnet.data.kinds import DATASET_KINDS, SYNTHETIC_KINDS
 from esnet.errors import CheckpointLoadError, DataError
 from orchestrator import __version__
+from orchestrator.records import StageState
 
 EXIT_FAILED, EXIT_BAD_INPUT, EXIT_BUSY, EXIT_STOPPED = 1, 2, 3, 130
 
@@ -170,7 +171,7 @@ def _ws_flag(workspace) -> str:
 def plan_cmd(pipelines, workspace, overrides, seeds):
     """Show what `run` would do (run, resume, reuse, skip) without running anything or needing the data."""
     from .data import Datasets
-    from .runner import RESUME, REUSE, RUN, UNKNOWN, plan
+    from .runner import plan
     from .store import Workspace, workspace_path
 
     ws = Workspace(workspace_path(workspace))
@@ -182,9 +183,9 @@ def plan_cmd(pipelines, workspace, overrides, seeds):
         rows = [["stage", "kind", "from", "data", "key", "action"]]
         for p in plan(spec, ws if ws.exists else None, Datasets(None), strict_data=False):
             action, note = _ACTIONS[p.state], p.note
-            if p.state in (RUN, RESUME) and p.key in earlier:
-                action, note = _ACTIONS[REUSE], f"from {earlier[p.key]}, computed earlier in this run"
-            elif p.state in (RUN, RESUME, UNKNOWN) and p.key:
+            if p.state in (StageState.RUN, StageState.RESUME) and p.key in earlier:
+                action, note = _ACTIONS[StageState.REUSE], f"from {earlier[p.key]}, computed earlier in this run"
+            elif p.state in (StageState.RUN, StageState.RESUME, StageState.UNKNOWN) and p.key:
                 earlier[p.key] = f"{spec.name}:{p.name}"
             counts[action] = counts.get(action, 0) + 1
             start = p.upstream or _checkpoint_name(spec, p.name)
@@ -200,7 +201,13 @@ def _checkpoint_name(spec, stage: str) -> str:
 
 
 _STATUS_METRICS = ("epe", "d1_all", "mask_auc", "val_epe", "val_d1_all", "bench_ms", "steps")
-_ACTIONS = {"done": "skip (done)", "reuse": "reuse", "resume": "resume", "run": "run", "unknown": "run"}
+_ACTIONS = {
+    StageState.DONE: "skip (done)",
+    StageState.REUSE: "reuse",
+    StageState.RESUME: "resume",
+    StageState.RUN: "run",
+    StageState.UNKNOWN: "run",
+}
 
 
 def _table(rows: list[list[str]], indent: str = "") -> str:

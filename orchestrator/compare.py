@@ -25,18 +25,18 @@ def rows_for(pipelines, workspace) -> tuple[list[dict], list[str]]:
     rows, metric_names = [], []
     for path in pipelines:
         spec = load_pipeline(path)
-        records = [r for r in ws.pipeline_records(spec.name) if r.get("status") == "FINISHED"] if ws.exists else []
+        records = [r for r in ws.pipeline_records(spec.name) if r.finished] if ws.exists else []
         by_seed: dict[str, dict[int, float]] = {}
         for r in records:
-            for k, v in r.get("metrics", {}).items():
-                by_seed.setdefault(k, {})[r["seed"]] = float(v)
+            for k, v in (r.metrics or {}).items():
+                by_seed.setdefault(k, {})[r.seed] = float(v)
         values = {k: list(v.values()) for k, v in by_seed.items()}
         for k in values:
             if k not in metric_names and k.rpartition("/")[2] in HEADLINE:
                 metric_names.append(k)
         rows.append({
             "schedule": spec.schedule, "pipeline": spec.name, "model": spec.model_label,
-            "seeds": sorted(r["seed"] for r in records), "values": values, "by_seed": by_seed,
+            "seeds": sorted(r.seed for r in records), "values": values, "by_seed": by_seed,
         })  # fmt: skip
     return rows, sorted(metric_names, key=_headline_order)
 

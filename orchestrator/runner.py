@@ -18,19 +18,18 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
-from pathlib import Path
+from dataclasses import dataclass, field, replace
 
 from stages import StageStopped, faults, get_kind
 
 from . import __version__
-from .context import StopFlag, warn
+from .context import StopFlag, build_context, warn
 from .data import Datasets, require_ground_truth
 from .graph import stage_keys, topological_order
+from .records import PipelineRecord, RunStatus, StageEntry, StageRecord, StageState
 from .spec import PipelineSpec, SpecError, StageSpec
-from .store import LockHeld, StageDir, Workspace, read_json, sha256_file
+from .store import LockHeld, StageDir, Workspace, sha256_file
 
-DONE, REUSE, RESUME, RUN, UNKNOWN = "done", "reuse", "resume", "run", "unknown"
 PARENT_TAG = "mlflow.parentRunId"  # MLflow's link from a child run to its parent
 WORKSPACE_TAG = "orchestrator.workspace"  # on parent runs: the workspace's id (Workspace.identity)
 
@@ -49,9 +48,9 @@ class StagePlan:
     kind: str
     upstream: str | None
     key: str | None
-    state: str
+    state: StageState
     data: str
-    record: dict | None = None
+    record: StageRecord | None = None
     note: str = ""
 
 
@@ -73,15 +72,15 @@ def plan(spec: PipelineSpec, workspace: Workspace | None, datasets: Datasets, st
         require_ground_truth(spec, datasets)
         check_from_checkpoints(spec)
     previous = workspace.pipeline_record(spec.name, spec.seed) if workspace and workspace.exists else None
-    mine = (previous or {}).get("stages", {})
+    mine = previous or PipelineRecord()
     out = []
     for name in topological_order(spec):
         st = spec.stages[name]
         key = keys[name]
         data = ", ".join(str(r) for r in st.data_refs()) or "-"
-        p = StagePlan(name, st.kind, st.upstream, key, RUN, data)
+        p = StagePlan(name, st.kind, st.upstream, key, StageState.RUN, data)
         if key is None:
-            p.state, p.note = UNKNOWN, "dataset not found here: key unknown"
+            p.state, p.note = StageState.UNKNOWN, "dataset not found here: key unknown"
         elif workspace is not None and workspace.exists:
             sd = workspace.stage(key)
             try:
@@ -89,12 +88,11 @@ def plan(spec: PipelineSpec, workspace: Workspace | None, datasets: Datasets, st
             except ValueError as exc:
                 p.note = f"damaged record, will redo ({exc})"
             if p.record is not None:
-                done_here = mine.get(name, {}).get("key") == key and bool(mine[name].get("run_id"))
-                p.state = DONE if done_here else REUSE
-                if p.state == REUSE:
-                    p.note = f"from {p.record.get('pipeline')}:{p.record.get('stage')}"
+                p.state = StageState.DONE if mine.done_here(name, key) else StageState.REUSE
+                if p.state == StageState.REUSE:
+                    p.note = f"from {p.record.origin}"
             elif sd.has_checkpoints():
-                p.state = RESUME
+                p.state = StageState.RESUME
         out.append(p)
     return out
 
@@ -124,24 +122,6 @@ def check_from_checkpoints(spec: PipelineSpec) -> None:
             )
 
 
-def _checkpoint_unchanged(st: StageSpec) -> None:
-    """The stage's `from_checkpoint:` file still has the sha256 its key was computed from."""
-    try:
-        now = sha256_file(st.from_checkpoint)
-    except OSError as exc:
-        raise SpecError(
-            st.checkpoint_at,
-            f"stage '{st.name}': cannot read from_checkpoint file {st.from_checkpoint}: {exc.strerror or exc}",
-        ) from None
-    if now != st.checkpoint_sha256:
-        raise SpecError(
-            st.checkpoint_at,
-            f"stage '{st.name}': from_checkpoint file {st.from_checkpoint} changed since the pipeline was read "
-            f"(sha256 {now[:16]}..., keyed by {st.checkpoint_sha256[:16]}...): run again to key the stage by the "
-            "file as it is now",
-        )
-
-
 def _checkpoint_tags(st: StageSpec) -> dict[str, str]:
     if st.from_checkpoint is None:
         return {}
@@ -166,7 +146,7 @@ class Runner:
             self._tracker = self.make_tracker()
         return self._tracker
 
-    def run(self, specs: Iterable[PipelineSpec]) -> list[dict]:
+    def run(self, specs: Iterable[PipelineSpec]) -> list[PipelineRecord]:
         summaries = []
         try:
             with _signals(self.stop):
@@ -183,7 +163,7 @@ class Runner:
         return shlex.join(self.command)
 
     # --------------------------------------------------------------------------------------------- one pipeline
-    def run_pipeline(self, spec: PipelineSpec) -> dict:
+    def run_pipeline(self, spec: PipelineSpec) -> PipelineRecord:
         ws = self.workspace
         datasets = Datasets(ws)
         label = f"{spec.name} (seed {spec.seed}, {spec.schedule})"
@@ -193,23 +173,23 @@ class Runner:
                 warn(f"{label}: taking over the lock left by dead process {lock.stale.get('pid')}")
             stages = plan(spec, ws, datasets, strict_data=True)
             try:
-                previous = read_json(ws.pipeline_record_path(spec.name, spec.seed)) or {}
+                previous = ws.read_pipeline_record(spec.name, spec.seed)
             except ValueError as exc:
                 warn(f"{label}: {exc}; starting a new pipeline run (stages already done are reused, not retrained)")
-                previous = {}
+                previous = None
             keys = {p.name: p.key for p in stages}
             if (
-                previous.get("status") == "FINISHED"
-                and previous.get("keys") == keys
-                and all(p.state == DONE for p in stages)
+                previous is not None
+                and previous.finished
+                and previous.keys == keys
+                and all(p.state == StageState.DONE for p in stages)
             ):
                 self.out(f"{label}: up to date, nothing to run")
                 return previous
-            recorded = previous.get("parent_run_id") if previous.get("keys") == keys else None
-            if previous.get("status") == "FINISHED":
-                recorded = None
+            same = previous is not None and previous.keys == keys
+            recorded = previous.parent_run_id if same and not previous.finished else None
             # A process killed between creating the parent run and recording it left that run RUNNING: adopt it.
-            resume_parent = recorded or self._orphan_parent(spec, previous.get("parent_run_id"))
+            resume_parent = recorded or self._orphan_parent(spec, previous.parent_run_id if previous else None)
             from .tracking import source_tags  # the tracker imported MLflow already
 
             parent = self.tracker.start_pipeline_run(
@@ -231,46 +211,46 @@ class Runner:
                 import yaml
 
                 self.tracker.log_text(parent, yaml.safe_dump(spec.resolved, sort_keys=False), "pipeline.resolved.yaml")
-            record = {
-                "pipeline": spec.name,
-                "path": str(spec.path),
-                "schedule": spec.schedule,
-                "model": spec.model.model_dump(mode="json"),
-                "seed": spec.seed,
-                "experiment": spec.experiment,
-                "parent_run_id": parent,
-                "status": "RUNNING",
-                "keys": keys,
-                "stages": {k: v for k, v in previous.get("stages", {}).items() if v.get("key") == keys.get(k)},
-                "started": previous.get("started") if recorded else time.time(),
-            }
+            kept = previous.stages.items() if previous is not None else ()
+            record = PipelineRecord(
+                pipeline=spec.name,
+                path=str(spec.path),
+                schedule=spec.schedule,
+                model=spec.model.model_dump(mode="json"),
+                seed=spec.seed,
+                experiment=spec.experiment,
+                parent_run_id=parent,
+                status=RunStatus.RUNNING,
+                keys=keys,
+                stages={k: v for k, v in kept if v.key == keys.get(k)},
+                started=previous.started if recorded else time.time(),
+            )
             ws.write_pipeline_record(spec.name, spec.seed, record)
             self.out(f"{label}: {len(stages)} stages")
-            status = "FAILED"
+            status = RunStatus.FAILED
             try:
                 for i, p in enumerate(stages, 1):
                     if self.stop.is_set():  # a signal during a stage that does not check it, or a hand-over
                         raise Stopped(label)
-                    info = self._run_stage(spec, p, datasets, parent, record, f"[{i}/{len(stages)}]")
-                    record["stages"][p.name] = info
+                    entry = self._run_stage(spec, p, datasets, parent, record, f"[{i}/{len(stages)}]")
+                    record = record.with_stage(p.name, entry)
                     ws.write_pipeline_record(spec.name, spec.seed, record)
-                status = "FINISHED"
+                status = RunStatus.FINISHED
             except (Stopped, StageStopped):
-                status = "KILLED"
+                status = RunStatus.KILLED
                 raise Stopped(f"{label}: stopped; continue with: {self.continue_hint()}") from None
             finally:
-                record["status"] = status
                 final = _final_metrics(spec, record)
-                record["metrics"] = final
-                if status == "FINISHED":
+                record = replace(record, status=status, metrics=final)
+                if status == RunStatus.FINISHED:
                     self.tracker.log_metrics(parent, final, 0)
-                self.tracker.end_run(parent, status)
+                self.tracker.end_run(parent, status.value)
                 self.tracker.flush()
                 ws.write_pipeline_record(spec.name, spec.seed, record)
             return record
 
     # ------------------------------------------------------------------------------------------------ one stage
-    def _run_stage(self, spec, p: StagePlan, datasets, parent: str, record: dict, counter: str) -> dict:
+    def _run_stage(self, spec, p: StagePlan, datasets, parent: str, record: PipelineRecord, counter: str) -> StageEntry:
         ws = self.workspace
         st = spec.stages[p.name]
         sd = ws.stage(p.key)
@@ -283,9 +263,9 @@ class Runner:
         with lock:
             if lock.stale:
                 warn(f"stage {p.name}: taking over the lock left by dead process {lock.stale.get('pid')}")
-            mine = record["stages"].get(p.name, {})
+            done_here = record.done_here(p.name, p.key)
             try:
-                done = sd.record(verify=not (mine.get("key") == p.key and mine.get("run_id")))
+                done = sd.record(verify=not done_here)
             except ValueError as exc:
                 start = "its newest checkpoint" if sd.has_checkpoints() else "the start (no checkpoint is left)"
                 warn(f"stage {p.name}: {exc}; redoing the stage from {start}")
@@ -297,47 +277,44 @@ class Runner:
                 from stages.checkpoint import CheckpointStore
 
                 CheckpointStore(sd.checkpoints).prune()  # a kill came between the record and the prune
-            if done is not None and mine.get("key") == p.key and mine.get("run_id"):
+            if done is not None and done_here:
                 self.out(f"{counter} {p.name}: done (key {p.key}), skipped")
-                return {**mine, "state": DONE, "spent_s": 0.0, "saved_s": 0.0}
-            if done is not None and done.get("run_id") and done["run_id"] == self._stage_run(parent, spec, p):
+                return replace(record.stages[p.name], state=StageState.DONE, spent_s=0.0, saved_s=0.0)
+            if done is not None and done.run_id and done.run_id == self._stage_run(parent, spec, p):
                 # Done by this very pipeline run, which was killed before it recorded the hand-over.
                 self.out(f"{counter} {p.name}: done (key {p.key}), finishing its hand-over")
-                self.tracker.close_orphans([done["run_id"]], "FINISHED")
-                return {"key": p.key, "state": RUN, "run_id": done["run_id"], "metrics": done.get("metrics", {}),
-                        "spent_s": float(done.get("seconds", 0.0)), "saved_s": 0.0, "kind": p.kind}  # fmt: skip
+                self.tracker.close_orphans([done.run_id], RunStatus.FINISHED.value)
+                return StageEntry(p.key, StageState.RUN, done.run_id, done.metrics, spent_s=done.seconds, kind=p.kind)
             if done is not None:
                 return self._reuse(spec, p, done, parent, counter, datasets)
             return self._execute(spec, st, p, sd, datasets, parent, record, counter)
 
-    def _reuse(self, spec, p: StagePlan, done: dict, parent: str, counter: str, datasets: Datasets) -> dict:
-        self.out(f"{counter} {p.name}: reused (key {p.key}, from {done.get('pipeline')}:{done.get('stage')})")
+    def _reuse(
+        self, spec, p: StagePlan, done: StageRecord, parent: str, counter: str, datasets: Datasets
+    ) -> StageEntry:
+        self.out(f"{counter} {p.name}: reused (key {p.key}, from {done.origin})")
         run_id = self.tracker.start_stage_run(
             parent, spec.experiment, p.name,
-            tags={"stage": p.name, "stage_key": p.key, "kind": p.kind, "reused_from": str(done.get("run_id")),
-                  "checkpoint_path": str(done.get("checkpoint_path") or ""),
-                  "checkpoint_sha256": str(done.get("sha256") or ""), **_checkpoint_tags(spec.stages[p.name])},
+            tags={"stage": p.name, "stage_key": p.key, "kind": p.kind, "reused_from": str(done.run_id),
+                  "checkpoint_path": str(done.checkpoint_path or ""),
+                  "checkpoint_sha256": str(done.sha256 or ""), **_checkpoint_tags(spec.stages[p.name])},
             params={},
             resume_run_id=self._stage_run(parent, spec, p, reused=True),  # one made before a kill: no second one
         )  # fmt: skip
         self.tracker.log_inputs(run_id, _dataset_inputs(spec, spec.stages[p.name], self.workspace, datasets))
-        if done.get("metrics"):
-            self.tracker.log_metrics(run_id, done["metrics"], 0)
-        self.tracker.end_run(run_id, "FINISHED")
-        return {"key": p.key, "state": REUSE, "run_id": run_id, "metrics": done.get("metrics", {}),
-                "spent_s": 0.0, "saved_s": float(done.get("seconds", 0.0)), "kind": p.kind}  # fmt: skip
+        if done.metrics:
+            self.tracker.log_metrics(run_id, done.metrics, 0)
+        self.tracker.end_run(run_id, RunStatus.FINISHED.value)
+        return StageEntry(p.key, StageState.REUSE, run_id, done.metrics, saved_s=done.seconds, kind=p.kind)
 
-    def _execute(self, spec, st, p: StagePlan, sd: StageDir, datasets, parent, record, counter) -> dict:
+    def _execute(self, spec, st, p: StagePlan, sd: StageDir, datasets, parent, record, counter) -> StageEntry:
         resuming = sd.has_checkpoints()
         info = sd.run_info()
-        upstream = None
-        if st.upstream is not None:
-            up = self.workspace.stage(record["keys"][st.upstream])
-            up.record(verify=True)  # a damaged hand-over must not start a stage from wrong weights
-            upstream = up.final
-        elif st.from_checkpoint is not None:
-            _checkpoint_unchanged(st)  # the key was computed from the file as it was read: it must still be that
-            upstream = st.from_checkpoint
+        # Built (and the checkpoint it starts from checked) before the stage's MLflow run exists: a refused start
+        # leaves no run behind. The run's id is set once the run is made.
+        ctx = build_context(
+            spec, p.name, self.workspace, datasets, record.keys, tracker=self.tracker, run_id=None, stop=self.stop
+        )
         run_id = self.tracker.start_stage_run(
             parent, spec.experiment, p.name,
             tags={"stage": p.name, "stage_key": p.key, "kind": p.kind, "pipeline": spec.name,
@@ -349,25 +326,20 @@ class Runner:
         sd.write_run_info({"run_id": run_id, "pipeline": spec.name, "stage": p.name})
         self.tracker.log_inputs(run_id, _dataset_inputs(spec, st, self.workspace, datasets))
         self.out(f"{counter} {p.name}: {'resuming' if resuming else 'running'} {p.kind} (key {p.key})")
-        from .context import OrchestratorContext
-
-        ctx = OrchestratorContext(
-            name=p.name, config=st.config, model=spec.model, seed=spec.seed, work_dir=sd.root, upstream=upstream,
-            spec=spec, datasets=datasets, tracker=self.tracker, run_id=run_id, stop=self.stop,
-        )  # fmt: skip
+        ctx.run_id = run_id
         kind = get_kind(st.kind)
         started = time.perf_counter()
         sampler = self.tracker.system_metrics(run_id) if st.config.runtime.system_metrics else None
         try:
             if self.nproc > 1 and kind.trains:
-                result = self._distributed(spec, p, run_id)
+                result = self._distributed(spec, p, run_id, record.keys)
             else:
                 result = kind.run(ctx)
         except StageStopped:
-            self.tracker.end_run(run_id, "KILLED")
+            self.tracker.end_run(run_id, RunStatus.KILLED.value)
             raise
         except Exception as exc:
-            self.tracker.end_run(run_id, "FAILED")
+            self.tracker.end_run(run_id, RunStatus.FAILED.value)
             where = f"stage {p.name} ({p.kind}) failed: {type(exc).__name__}: {exc}"
             hint = f"fix it, then `{self.continue_hint()}` continues from the last checkpoint"
             raise StageFailed(f"{where}; {hint}") from exc
@@ -378,13 +350,13 @@ class Runner:
         for art in result.artifacts:
             self.tracker.log_artifact(run_id, art, "visualizations")
         sha = sha256_file(result.checkpoint) if result.checkpoint else None
-        done = {
-            "key": p.key, "kind": p.kind, "stage": p.name, "pipeline": spec.name, "run_id": run_id,
-            "checkpoint": result.checkpoint.name if result.checkpoint else None,
-            "checkpoint_path": str(result.checkpoint) if result.checkpoint else None, "sha256": sha,
-            "size": result.checkpoint.stat().st_size if result.checkpoint else None,
-            "metrics": result.metrics, "seconds": result.seconds, "version": __version__, "finished": time.time(),
-        }  # fmt: skip
+        done = StageRecord(
+            key=p.key, kind=p.kind, stage=p.name, pipeline=spec.name, run_id=run_id,
+            checkpoint=result.checkpoint.name if result.checkpoint else None,
+            checkpoint_path=str(result.checkpoint) if result.checkpoint else None, sha256=sha,
+            size=result.checkpoint.stat().st_size if result.checkpoint else None,
+            metrics=result.metrics, seconds=result.seconds, version=__version__, finished=time.time(),
+        )  # fmt: skip
         if sha:
             self.tracker.set_tags(run_id, {"checkpoint_path": str(result.checkpoint), "checkpoint_sha256": sha})
             if spec.tracking.log_models:  # uploaded from the stage folder (final.pt stays there for a replay)
@@ -393,10 +365,11 @@ class Runner:
         self.tracker.flush()  # a kill after the record must not lose them: the stage is not executed again
         sd.write_record(done)  # the stage is done from here on
         faults.point("handover")
-        self.tracker.end_run(run_id, "FINISHED")
+        self.tracker.end_run(run_id, RunStatus.FINISHED.value)
         ctx.checkpoints.prune()
-        return {"key": p.key, "state": RESUME if resuming else RUN, "run_id": run_id, "metrics": result.metrics,
-                "spent_s": wall, "saved_s": 0.0, "kind": p.kind}  # fmt: skip
+        return StageEntry(
+            p.key, StageState.RESUME if resuming else StageState.RUN, run_id, result.metrics, spent_s=wall, kind=p.kind
+        )
 
     def _stage_run(self, parent: str, spec: PipelineSpec, p: StagePlan, reused: bool = False) -> str | None:
         """The id of a run already made for this stage under `parent` (reused or not), if MLflow can tell."""
@@ -417,17 +390,11 @@ class Runner:
             self.tracker.close_orphans([run_id, *(r.run_id for r in children)], "KILLED")
         return orphans[0] if orphans else None
 
-    def _distributed(self, spec: PipelineSpec, p: StagePlan, run_id: str):
+    def _distributed(self, spec: PipelineSpec, p: StagePlan, run_id: str, keys: dict[str, str | None]):
         """Run a training stage under torchrun with `nproc` processes (orchestrator.worker)."""
-        from stages.base import StageResult
+        from .worker import read_result, write_job
 
-        sd = self.workspace.stage(p.key)
-        job = sd.root / "job.json"
-        job.write_text(json.dumps({
-            "workspace": str(self.workspace.root), "pipeline": str(spec.path), "resolved": spec.resolved,
-            "stage": p.name, "key": p.key, "run_id": run_id, "seed": spec.seed,
-            "checkpoint_sha256": spec.stages[p.name].checkpoint_sha256,
-        }))  # fmt: skip
+        job = write_job(self.workspace, spec, p.name, keys, run_id)
         cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={self.nproc}",
                "-m", "orchestrator.worker", str(job)]  # fmt: skip
         self.tracker.flush()
@@ -438,12 +405,10 @@ class Runner:
                 proc.wait()
                 raise StageStopped(f"stage {p.name} stopped")
             time.sleep(0.2)
-        result_path = sd.root / "result.json"
-        if proc.returncode != 0 or not result_path.exists():
+        result = read_result(self.workspace.stage(p.key)) if proc.returncode == 0 else None
+        if result is None:
             raise RuntimeError(f"torchrun exited with status {proc.returncode}")
-        res = json.loads(result_path.read_text())
-        result_path.unlink()
-        return StageResult(Path(res["checkpoint"]) if res["checkpoint"] else None, res["metrics"], res["seconds"])
+        return result
 
 
 _CONTEXT = {"data": "training", "val": "validation"}  # MLflow's mlflow.data.context values
@@ -475,18 +440,18 @@ def _dataset_inputs(spec: PipelineSpec, st: StageSpec, workspace: Workspace, dat
     return out
 
 
-def _final_metrics(spec: PipelineSpec, record: dict) -> dict[str, float]:
+def _final_metrics(spec: PipelineSpec, record: PipelineRecord) -> dict[str, float]:
     """Metrics copied onto the parent run: each evaluate stage's (`eval/<m>` when there is one, else
     `<stage>/<m>`), compute spent and saved by reuse."""
-    stages = record["stages"]
+    stages = record.stages
     evals = [n for n in topological_order(spec) if spec.stages[n].kind == "evaluate" and n in stages]
     out: dict[str, float] = {}
     for n in evals:
         prefix = "eval" if len(evals) == 1 else n
-        for k, v in stages[n].get("metrics", {}).items():
+        for k, v in stages[n].metrics.items():
             out[f"{prefix}/{k}"] = float(v)
-    out["compute_s"] = sum(float(s.get("spent_s", 0.0)) for s in stages.values())
-    out["saved_by_reuse_s"] = sum(float(s.get("saved_s", 0.0)) for s in stages.values())
+    out["compute_s"] = sum(float(s.spent_s) for s in stages.values())
+    out["saved_by_reuse_s"] = sum(float(s.saved_s) for s in stages.values())
     return out
 
 

@@ -3,10 +3,17 @@
 from __future__ import annotations
 
 from .data import Datasets
-from .runner import plan
+from .records import PipelineRecord, StageState
+from .runner import StagePlan, plan
 from .store import Workspace, workspace_path
 
-_STATE = {"done": "done", "reuse": "done (reusable)", "resume": "interrupted", "run": "pending", "unknown": "unknown"}
+_STATE = {
+    StageState.DONE: "done",
+    StageState.REUSE: "done (reusable)",
+    StageState.RESUME: "interrupted",
+    StageState.RUN: "pending",
+    StageState.UNKNOWN: "unknown",
+}
 
 
 def collect(pipelines, workspace, overrides, seeds) -> list[dict]:
@@ -17,7 +24,7 @@ def collect(pipelines, workspace, overrides, seeds) -> list[dict]:
         from .cli import _load
 
         for spec in _load(pipelines, overrides, seeds):
-            record = ws.pipeline_record(spec.name, spec.seed) or {} if ws.exists else {}
+            record = (ws.pipeline_record(spec.name, spec.seed) if ws.exists else None) or PipelineRecord()
             for p in plan(spec, ws if ws.exists else None, Datasets(None), strict_data=False):
                 rows.append(_row(ws, spec.name, spec.seed, p.name, p.key, _state(ws, p), record))
         return rows
@@ -25,20 +32,21 @@ def collect(pipelines, workspace, overrides, seeds) -> list[dict]:
         return rows
     for folder in sorted((ws.root / "pipelines").iterdir()):
         for record in ws.pipeline_records(folder.name):
-            for name, info in record.get("stages", {}).items():
-                state = "done" if info.get("key") and ws.stage(info["key"]).record_path.exists() else "interrupted"
-                rows.append(_row(ws, record["pipeline"], record["seed"], name, info.get("key"), state, record))
+            for name, entry in record.stages.items():
+                state = "done" if entry.key and ws.stage(entry.key).record_path.exists() else "interrupted"
+                rows.append(_row(ws, record.pipeline, record.seed, name, entry.key, state, record))
     return rows
 
 
-def _state(ws: Workspace, p) -> str:
-    if p.key is not None and ws.exists and p.state in ("resume", "run") and ws.stage(p.key).lock().held():
+def _state(ws: Workspace, p: StagePlan) -> str:
+    running = p.state in (StageState.RESUME, StageState.RUN)
+    if p.key is not None and ws.exists and running and ws.stage(p.key).lock().held():
         return "running"
     return _STATE[p.state]
 
 
-def _row(ws: Workspace, pipeline: str, seed: int, stage: str, key, state: str, record: dict) -> dict:
-    info = record.get("stages", {}).get(stage, {}) if record.get("keys", {}).get(stage) == key else {}
+def _row(ws: Workspace, pipeline: str, seed: int, stage: str, key, state: str, record: PipelineRecord) -> dict:
+    entry = record.entry(stage) if record.keys.get(stage) == key else None
     checkpoint = None
     if key is not None and ws.exists:
         final = ws.stage(key).final
@@ -50,6 +58,6 @@ def _row(ws: Workspace, pipeline: str, seed: int, stage: str, key, state: str, r
         "key": key,
         "state": state,
         "checkpoint": checkpoint,
-        "run_id": info.get("run_id"),
-        "metrics": info.get("metrics", {}),
+        "run_id": entry.run_id if entry else None,
+        "metrics": entry.metrics if entry else {},
     }

@@ -1,11 +1,11 @@
 """The workspace: stages stored by key, atomic JSON records, synthetic worlds, and locks naming their holder.
 
 <workspace>/
-  stages/<key>/record.json       written last and atomically: the stage is done
+  stages/<key>/record.json       written last and atomically: the stage is done (records.StageRecord)
   stages/<key>/final.pt          the stage's self-describing checkpoint (its sha256 is in the record)
   stages/<key>/checkpoints/      training states while the stage runs (pruned once it is done)
   stages/<key>/run.json          the stage's MLflow run id, so a resumed stage continues its run
-  pipelines/<name>/seed-<n>.json the last run of a pipeline with that seed (stage keys, states, run ids)
+  pipelines/<name>/seed-<n>.json the last run of a pipeline with that seed (records.PipelineRecord)
   data/<identity>/               synthetic worlds, generated on first use
   mlflow.db, mlartifacts/        the default MLflow store
   workspace-id                   a random id, tagged on parent runs so a shared MLflow store tells workspaces apart
@@ -27,6 +27,9 @@ from typing import Any
 
 from esnet.fileio import atomic_write_bytes
 from stages import faults
+from stages.base import FINAL_CHECKPOINT
+
+from .records import PipelineRecord, StageRecord
 
 DEFAULT_WORKSPACE = "runs"
 
@@ -154,31 +157,33 @@ class StageDir:
 
     @property
     def final(self) -> Path:
-        return self.root / "final.pt"
+        return self.root / FINAL_CHECKPOINT
 
     @property
     def checkpoints(self) -> Path:
         return self.root / "checkpoints"
 
-    def record(self, verify: bool = False) -> dict | None:
+    def record(self, verify: bool = False) -> StageRecord | None:
         """The done record, checked against the final checkpoint: its size always, its sha256 with `verify`
         (hashing a full-size model takes a while, so it is done where the checkpoint is about to be used).
         ValueError when damaged."""
-        rec = read_json(self.record_path)
-        if rec is None:
+        raw = read_json(self.record_path)
+        if raw is None:
             return None
-        if not isinstance(rec, dict) or "key" not in rec or "metrics" not in rec:
-            raise ValueError(f"{self.record_path} is damaged (missing fields)")
-        if rec.get("checkpoint"):
-            path = self.root / rec["checkpoint"]
-            if not path.exists() or path.stat().st_size != rec.get("size"):
+        try:
+            rec = StageRecord.from_json(raw)
+        except ValueError as exc:
+            raise ValueError(f"{self.record_path} is damaged ({exc})") from None
+        if rec.checkpoint:
+            path = self.root / rec.checkpoint
+            if not path.exists() or path.stat().st_size != rec.size:
                 raise ValueError(f"{path} is missing or not the size recorded in {self.record_path.name}")
-            if verify and sha256_file(path) != rec.get("sha256"):
+            if verify and sha256_file(path) != rec.sha256:
                 raise ValueError(f"{path} does not match the sha256 in {self.record_path.name}")
         return rec
 
-    def write_record(self, record: dict) -> None:
-        write_json(self.record_path, record)
+    def write_record(self, record: StageRecord) -> None:
+        write_json(self.record_path, record.to_json())
 
     def has_checkpoints(self) -> bool:
         return self.checkpoints.is_dir() and any(self.checkpoints.glob("state-*.ckpt"))
@@ -194,6 +199,15 @@ class StageDir:
 
     def lock(self) -> Lock:
         return Lock(self.root / "lock", f"stage {self.root.name}")
+
+
+def _pipeline_record(path: Path, raw: Any) -> PipelineRecord | None:
+    if not raw:  # an empty document, as `read_json` of no file: no record
+        return None
+    try:
+        return PipelineRecord.from_json(raw)
+    except ValueError as exc:
+        raise ValueError(f"{path} is damaged ({exc})") from None
 
 
 class Workspace:
@@ -229,26 +243,33 @@ class Workspace:
     def pipeline_record_path(self, name: str, seed: int) -> Path:
         return self.root / "pipelines" / name / f"seed-{seed}.json"
 
-    def pipeline_record(self, name: str, seed: int) -> dict | None:
+    def read_pipeline_record(self, name: str, seed: int) -> PipelineRecord | None:
+        """The record of the pipeline's last run with that seed; None if there is none; ValueError if damaged."""
+        path = self.pipeline_record_path(name, seed)
+        return _pipeline_record(path, read_json(path))
+
+    def pipeline_record(self, name: str, seed: int) -> PipelineRecord | None:
+        """As read_pipeline_record, with a damaged record taken as none."""
         try:
-            return read_json(self.pipeline_record_path(name, seed))
+            return self.read_pipeline_record(name, seed)
         except ValueError:
             return None
 
-    def pipeline_records(self, name: str) -> list[dict]:
+    def pipeline_records(self, name: str) -> list[PipelineRecord]:
+        """The records of every seed's last run of the pipeline; damaged ones left out."""
         folder = self.root / "pipelines" / name
         out = []
         for path in sorted(folder.glob("seed-*.json")) if folder.is_dir() else []:
             try:
-                rec = read_json(path)
+                rec = _pipeline_record(path, read_json(path))
             except ValueError:
                 continue
-            if rec:
+            if rec is not None:
                 out.append(rec)
         return out
 
-    def write_pipeline_record(self, name: str, seed: int, record: dict) -> None:
-        write_json(self.pipeline_record_path(name, seed), record)
+    def write_pipeline_record(self, name: str, seed: int, record: PipelineRecord) -> None:
+        write_json(self.pipeline_record_path(name, seed), record.to_json())
 
     def pipeline_lock(self, name: str, seed: int) -> Lock:
         return Lock(self.root / "pipelines" / name / f"seed-{seed}.lock", f"pipeline {name} (seed {seed})")

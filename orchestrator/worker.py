@@ -2,8 +2,10 @@
 
     python -m torch.distributed.run --standalone --nproc_per_node N -m orchestrator.worker STAGE_DIR/job.json
 
-Every rank builds the same context from the job file; rank 0 logs to MLflow and writes checkpoints and
-result.json, which the runner turns into the stage record.
+The runner writes the job (`write_job`: job.json, and the resolved pipeline as job.resolved.yaml beside it);
+every rank builds the same context from it with `build_context`, as the runner does in one process (the
+checkpoint the stage starts from checked the same way); rank 0 logs to MLflow and writes checkpoints and
+result.json, which the runner reads back (`read_result`) and turns into the stage record.
 """
 
 from __future__ import annotations
@@ -12,21 +14,65 @@ import json
 import os
 import signal
 import sys
+from collections.abc import Mapping
 from pathlib import Path
 
-import torch
-import torch.distributed as dist
 import yaml
 
 from stages import StageStopped, get_kind
+from stages.base import StageResult
 
-from .context import OrchestratorContext, StopFlag
+from .context import OrchestratorContext, StopFlag, build_context
 from .data import Datasets
-from .spec import load_pipeline
-from .store import Workspace
+from .spec import PipelineSpec, load_pipeline
+from .store import StageDir, Workspace
+
+JOB, RESOLVED, RESULT = "job.json", "job.resolved.yaml", "result.json"  # in the stage's folder
+
+
+def write_job(
+    workspace: Workspace, spec: PipelineSpec, stage: str, keys: Mapping[str, str | None], run_id: str
+) -> Path:
+    """The job file of `stage` for the workers (and the resolved pipeline they load), in the stage's folder."""
+    sd = workspace.stage(keys[stage])
+    (sd.root / RESOLVED).write_text(yaml.safe_dump(spec.resolved, sort_keys=False))
+    job = sd.root / JOB
+    job.write_text(json.dumps({
+        "workspace": str(workspace.root), "pipeline": str(spec.path), "stage": stage, "key": keys[stage],
+        "keys": dict(keys), "run_id": run_id, "seed": spec.seed,
+        "checkpoint_sha256": spec.stages[stage].checkpoint_sha256,
+    }))  # fmt: skip
+    return job
+
+
+def job_context(
+    job: Mapping, *, tracker: object | None, stop: StopFlag, rank: int = 0, world_size: int = 1
+) -> OrchestratorContext:
+    """The context a worker runs its stage in; raises, as the runner's does, when the checkpoint the stage
+    starts from is not the one the runner keyed it by (an upstream stage's whose sha256 is not its record's, a
+    `from_checkpoint:` file changed since)."""
+    ws = Workspace(Path(job["workspace"]))
+    spec = load_pipeline(ws.stage(job["key"]).root / RESOLVED, env={}).with_seed(job["seed"])
+    return build_context(
+        spec, job["stage"], ws, Datasets(ws), job["keys"], tracker=tracker, run_id=job["run_id"], stop=stop,
+        rank=rank, world_size=world_size, checkpoint_sha256=job.get("checkpoint_sha256"),
+    )  # fmt: skip
+
+
+def read_result(sd: StageDir) -> StageResult | None:
+    """The result rank 0 wrote (and removes its file), or None when it wrote none."""
+    path = sd.root / RESULT
+    if not path.exists():
+        return None
+    res = json.loads(path.read_text())
+    path.unlink()
+    return StageResult(Path(res["checkpoint"]) if res["checkpoint"] else None, res["metrics"], res["seconds"])
 
 
 def main(job_path: str) -> int:
+    import torch
+    import torch.distributed as dist
+
     job = json.loads(Path(job_path).read_text())
     rank, world = int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])
     backend = "nccl" if torch.cuda.is_available() else "gloo"
@@ -37,37 +83,17 @@ def main(job_path: str) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda s, f: stop.set(s))
 
-    ws = Workspace(Path(job["workspace"]))
-    sd = ws.stage(job["key"])
-    resolved = sd.root / "job.resolved.yaml"
-    if rank == 0:
-        resolved.write_text(yaml.safe_dump(job["resolved"], sort_keys=False))
-    dist.barrier()
-    spec = load_pipeline(resolved, env={}).with_seed(job["seed"])
-    st = spec.stages[job["stage"]]
     tracker = None
-    if rank == 0:
-        from .tracking import Tracker
-
-        tracker = Tracker(ws.root).open()
-    upstream = None
-    if st.upstream is not None:
-        record = ws.pipeline_record(spec.name, spec.seed) or {}
-        upstream = ws.stage(record["keys"][st.upstream]).final
-    elif st.from_checkpoint is not None:
-        if st.checkpoint_sha256 != job.get("checkpoint_sha256"):  # changed after the runner checked it
-            raise ValueError(f"from_checkpoint file {st.from_checkpoint} changed while the stage was starting")
-        upstream = st.from_checkpoint
-    ctx = OrchestratorContext(
-        name=st.name, config=st.config, model=spec.model, seed=spec.seed, work_dir=sd.root, upstream=upstream,
-        spec=spec, datasets=Datasets(ws), tracker=tracker, run_id=job["run_id"], stop=stop, rank=rank,
-        world_size=world,
-    )  # fmt: skip
     code = 0
     try:
-        result = get_kind(st.kind).run(ctx)
         if rank == 0:
-            (sd.root / "result.json").write_text(json.dumps({
+            from .tracking import Tracker
+
+            tracker = Tracker(Path(job["workspace"])).open()
+        ctx = job_context(job, tracker=tracker, stop=stop, rank=rank, world_size=world)
+        result = get_kind(ctx.spec.stages[ctx.name].kind).run(ctx)
+        if rank == 0:
+            (ctx.work_dir / RESULT).write_text(json.dumps({
                 "checkpoint": str(result.checkpoint) if result.checkpoint else None,
                 "metrics": result.metrics, "seconds": result.seconds,
             }))  # fmt: skip

@@ -15,6 +15,8 @@ from typing import Any, ClassVar, Protocol
 
 from .config import DataRef, ModelConfig, StageConfig
 
+FINAL_CHECKPOINT = "final.pt"  # the file name of a stage's final checkpoint in its folder (StageContext.final)
+
 
 @dataclass
 class StageResult:
@@ -40,6 +42,7 @@ class StageContext(Protocol):
     seed: int
     work_dir: Path
     upstream: Path | None  # the upstream stage's final checkpoint, or None to start from scratch
+    final: Path  # where the stage writes its final checkpoint (work_dir / FINAL_CHECKPOINT)
     rank: int
     world_size: int
 
@@ -67,4 +70,3 @@ class StageKind(Protocol):
     trains: bool  # produces weights (and so a checkpoint the next stage can start from): stages.traits.TRAINS
 
     def run(self, ctx: StageContext) -> StageResult: ...
-

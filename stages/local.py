@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from .base import FINAL_CHECKPOINT
 from .checkpoint import CheckpointStore
 from .config import DataRef, ModelConfig, StageConfig
 
@@ -35,6 +36,10 @@ class LocalContext:
         self.work_dir.mkdir(parents=True, exist_ok=True)
         self.checkpoints = CheckpointStore(self.work_dir / "checkpoints", warn=self.warn)
         self._logged: dict[str, int] = {}
+
+    @property
+    def final(self) -> Path:
+        return self.work_dir / FINAL_CHECKPOINT
 
     def dataset(self, ref: DataRef):
         entry = self.datasets[ref.dataset]

@@ -226,7 +226,7 @@ def run_training(
             save_model(model, ctx.work_dir / "last.pt", stage=ctx.name, seed=ctx.seed, steps=pos.step)
             model.load_state_dict(read_checkpoint(select.path)["state_dict"])
             final_metrics = select.best["metrics"]
-        path = save_model(model, ctx.work_dir / "final.pt", stage=ctx.name, seed=ctx.seed, steps=pos.step)
+        path = save_model(model, ctx.final, stage=ctx.name, seed=ctx.seed, steps=pos.step)
     metrics = {f"val_{k}": v for k, v in final_metrics.items()}
     if select is not None and lead:
         metrics["selected_step"] = float(select.best["step"])

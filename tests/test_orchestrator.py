@@ -207,6 +207,7 @@ def test_plan_of_several_pipelines_shows_what_they_share(tmp_path):
 
 def test_compare_baseline_pairs_the_seeds(tmp_path):
     """Δ is computed seed by seed over the seeds both pipelines ran (hand-computed here), not from the means."""
+    from orchestrator.records import PipelineRecord, RunStatus
     from orchestrator.store import Workspace
 
     ws = Workspace(tmp_path / "w").create()
@@ -215,7 +216,7 @@ def test_compare_baseline_pairs_the_seeds(tmp_path):
     for name, values in (("smoke_sf_k", base), ("smoke_sf_ds_k", other)):
         for seed, v in values.items():
             metrics = {"eval/epe": v, "compute_s": 10.0, "saved_by_reuse_s": 2.5 if name == "smoke_sf_ds_k" else 0.0}
-            ws.write_pipeline_record(name, seed, {"status": "FINISHED", "seed": seed, "metrics": metrics})
+            ws.write_pipeline_record(name, seed, PipelineRecord(status=RunStatus.FINISHED, seed=seed, metrics=metrics))
     args = ["compare", str(SMOKE_SF_K), str(SMOKE_SF_DS_K), "--workspace", str(ws.root), "--metric", "eval/epe"]
     data = json.loads(CliRunner().invoke(main, [*args, "--baseline", str(SMOKE_SF_K), "--format", "json"]).output)
     delta = {d["pipeline"]: d["delta"] for d in data}
