@@ -19,6 +19,9 @@ from esnet.errors import CheckpointLoadError, DataError
 from orchestrator import __version__
 from orchestrator.records import StageState
 
+from .console import table
+from .spec import load_pipelines
+
 EXIT_FAILED, EXIT_BAD_INPUT, EXIT_BUSY, EXIT_STOPPED = 1, 2, 3, 130
 
 
@@ -90,17 +93,6 @@ def _check_device(device: str) -> None:
         _fail(EXIT_BAD_INPUT, str(exc))
 
 
-def _load(paths, overrides, seeds):
-    """Every pipeline x seed, validated before anything is created. Seed-major: a long study stopped early has
-    every schedule for its first seeds rather than every seed of its first schedules."""
-    from .spec import load_pipeline
-
-    specs = [load_pipeline(path, overrides) for path in paths]
-    if not seeds:
-        return specs
-    return [spec.with_seed(s) for s in seeds for spec in specs]
-
-
 @click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 110})
 @click.version_option(__version__, prog_name="orchestrate")
 @click.option("--workspace", "-w", type=click.Path(file_okay=False, path_type=Path), default=None,
@@ -141,7 +133,7 @@ def run(pipelines, workspace, overrides, seeds, wait, nproc, skip_data_check):
     from .runner import Runner, plan
     from .store import Workspace, workspace_path
 
-    specs = _load(pipelines, overrides, seeds)
+    specs = load_pipelines(pipelines, overrides, seeds)
     root = workspace_path(workspace)
     for spec in specs:  # real data must be readable before anything is created
         plan(spec, None, Datasets(None), strict_data=True)
@@ -177,7 +169,7 @@ def plan_cmd(pipelines, workspace, overrides, seeds):
     ws = Workspace(workspace_path(workspace))
     earlier: dict[str, str] = {}  # key -> "pipeline:stage" that this same run computes first
     counts: dict[str, int] = {}
-    for spec in _load(pipelines, overrides, seeds):
+    for spec in load_pipelines(pipelines, overrides, seeds):
         model = f"{spec.model.arch} x{spec.model.width}" if spec.model_label != "sgbm" else "sgbm"
         click.echo(f"{spec.name}  seed {spec.seed}  schedule {spec.schedule}  model {model}")
         rows = [["stage", "kind", "from", "data", "key", "action"]]
@@ -190,7 +182,7 @@ def plan_cmd(pipelines, workspace, overrides, seeds):
             counts[action] = counts.get(action, 0) + 1
             start = p.upstream or _checkpoint_name(spec, p.name)
             rows.append([p.name, p.kind, start, p.data, p.key or "?", action + (f"  {note}" if note else "")])
-        click.echo(_table(rows, indent="  "))
+        click.echo(table(rows, indent="  "))
     click.echo("in all: " + ", ".join(f"{n} {a}" for a, n in sorted(counts.items())))
 
 
@@ -210,16 +202,6 @@ _ACTIONS = {
 }
 
 
-def _table(rows: list[list[str]], indent: str = "") -> str:
-    widths = [max(len(str(r[i])) for r in rows) for i in range(len(rows[0]))]
-    lines = []
-    for j, r in enumerate(rows):
-        lines.append(indent + "  ".join(str(c).ljust(w) for c, w in zip(r, widths, strict=True)).rstrip())
-        if j == 0:
-            lines.append(indent + "  ".join("-" * w for w in widths))
-    return "\n".join(lines)
-
-
 @main.command()
 @click.argument("pipelines", nargs=-1, type=click.Path(dir_okay=False))
 @workspace_option
@@ -236,12 +218,12 @@ def status(pipelines, workspace, overrides, seeds, as_json):
     if as_json:
         click.echo(json.dumps(rows, indent=2))
         return
-    table = [["pipeline", "seed", "stage", "state", "key", "run id", "metrics"]]
+    lines = [["pipeline", "seed", "stage", "state", "key", "run id", "metrics"]]
     for r in rows:
         shown = [k for k in _STATUS_METRICS if k in r["metrics"]]
         metrics = ", ".join(f"{k}={r['metrics'][k]:.4g}" for k in shown)
-        table.append([r["pipeline"], r["seed"], r["stage"], r["state"], r["key"] or "?", r["run_id"] or "-", metrics])
-    click.echo(_table(table) if rows else "nothing has run in this workspace yet")
+        lines.append([r["pipeline"], r["seed"], r["stage"], r["state"], r["key"] or "?", r["run_id"] or "-", metrics])
+    click.echo(table(lines) if rows else "nothing has run in this workspace yet")
 
 
 @main.command()

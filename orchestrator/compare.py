@@ -7,6 +7,7 @@ import io
 import json
 import statistics
 
+from .console import table
 from .store import Workspace, workspace_path
 
 # Default columns: the headline numbers of each evaluate stage (others with --metric, e.g. eval/bad1).
@@ -109,11 +110,10 @@ def compare_table(pipelines, workspace, metrics, fmt: str, baseline: str | None 
         lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
         lines += ["| " + " | ".join(c) + " |" for c in body]
         return "\n".join(lines) + f"\n\n{footer}"
-    from .cli import _table
 
     missing = [r["pipeline"] for r in rows if not r["seeds"]]
     note = f"\n(no finished run yet for: {', '.join(missing)})" if missing else ""
-    return _table([header, *body]) + f"\n{footer}" + note
+    return table([header, *body]) + f"\n{footer}" + note
 
 
 def totals_line(rows: list[dict]) -> str:

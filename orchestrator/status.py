@@ -5,6 +5,7 @@ from __future__ import annotations
 from .data import Datasets
 from .records import PipelineRecord, StageState
 from .runner import StagePlan, plan
+from .spec import load_pipelines
 from .store import Workspace, workspace_path
 
 _STATE = {
@@ -21,9 +22,7 @@ def collect(pipelines, workspace, overrides, seeds) -> list[dict]:
     ws = Workspace(workspace_path(workspace))
     rows = []
     if pipelines:
-        from .cli import _load
-
-        for spec in _load(pipelines, overrides, seeds):
+        for spec in load_pipelines(pipelines, overrides, seeds):
             record = (ws.pipeline_record(spec.name, spec.seed) if ws.exists else None) or PipelineRecord()
             for p in plan(spec, ws if ws.exists else None, Datasets(None), strict_data=False):
                 rows.append(_row(ws, spec.name, spec.seed, p.name, p.key, _state(ws, p), record))

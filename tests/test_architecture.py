@@ -23,11 +23,7 @@ PACKAGES = ("esnet", "stages", "orchestrator")
 MAX_LINES = 600
 
 # Cycles that belong to work in progress elsewhere (issue 15): each entry is one strongly connected component.
-KNOWN_CYCLES: set[frozenset[str]] = {
-    # compare and status borrow the CLI's table and pipeline-loading helpers (`from .cli import _table, _load`,
-    # function-level) while cli imports them for their commands; ends when those helpers get a module of their own.
-    frozenset({"orchestrator.cli", "orchestrator.compare", "orchestrator.status"}),
-}
+KNOWN_CYCLES: set[frozenset[str]] = set()  # none: keep it so
 
 
 def _modules() -> dict[str, Path]:

@@ -13,7 +13,7 @@ Layers, each importing only the ones above it:
 from esnet.data.kinds import DATASET_KINDS, NO_GROUND_TRUTH, SCHEDULE_TAGS, SPLITS, SYNTHETIC_KINDS  # their home
 
 from .checks import order_stages
-from .load import load_pipeline, schedule_label
+from .load import load_pipeline, load_pipelines, schedule_label
 from .schema import (
     DEFAULT_EXPERIMENT,
     EXTENSION_PREFIX,
@@ -62,6 +62,7 @@ __all__ = [
     "TrackingConfig",
     "did_you_mean",
     "load_pipeline",
+    "load_pipelines",
     "order_stages",
     "schedule_label",
 ]

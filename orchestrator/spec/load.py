@@ -99,6 +99,15 @@ def _validate(tree: _Node, path: Path, shown: str, env: Mapping[str, str] | None
     )
 
 
+def load_pipelines(paths, overrides=(), seeds=()) -> list[PipelineSpec]:
+    """Every pipeline x seed, validated before anything is created. Seed-major: a long study stopped early has
+    every schedule for its first seeds rather than every seed of its first schedules."""
+    specs = [load_pipeline(path, overrides) for path in paths]
+    if not seeds:
+        return specs
+    return [spec.with_seed(s) for s in seeds for spec in specs]
+
+
 def schedule_label(stages: Mapping[str, StageSpec], datasets: Mapping[str, DatasetSpec], order: list[str]) -> str:
     """`SF*+SF+DS+K`: the dataset tags of the chain of trained stages ending at the last training stage
     (`*` marks unsupervised pre-training), `ckpt+...` when that chain starts from a model file
