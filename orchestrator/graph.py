@@ -73,12 +73,7 @@ def stage_keys(spec: PipelineSpec, dataset_identity: DatasetIdentity, version: s
             upstream = "sha256:" + stage.checkpoint_sha256
         config = stage.config.key_fields()
         known = True
-        for field_name in ("data", "val"):
-            ref = getattr(stage.config, field_name, None)
-            if ref is None:
-                continue
-            dataset = spec.datasets[ref.dataset]
-            split = dataset.split(ref.split)
+        for field_name, dataset, split in spec.stage_datasets(stage):
             identity = dataset_identity(dataset, split)
             if identity is None:
                 known = False

@@ -419,12 +419,7 @@ def _dataset_inputs(spec: PipelineSpec, st: StageSpec, workspace: Workspace, dat
     (a synthetic world's folder in the workspace) as source. Tracking must not fail a stage: [] on any error."""
     out = []
     try:
-        for field_name in ("data", "val"):
-            ref = getattr(st.config, field_name, None)
-            if ref is None:
-                continue
-            ds = spec.datasets[ref.dataset]
-            split = ds.split(ref.split)
+        for field_name, ds, split in spec.stage_datasets(st):
             identity = datasets.identity(ds, split)
             root = workspace.synthetic_root(identity) if ds.synthetic is not None else ds.root
             context = "evaluation" if not st.trains and field_name == "data" else _CONTEXT[field_name]

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import shutil
 import socket
 import subprocess
 import sys
@@ -10,33 +9,19 @@ import time
 from pathlib import Path
 
 import pytest
-from helpers.tracking import latest_metrics, log_params, run_status, sync_workspace
+from helpers.tracking import latest_metrics, log_params, run_status, sync_workspace, workspace_with_store
 from mlflow import MlflowClient
 
-from orchestrator.tracking import LOCAL_ID_TAG, PLACEHOLDER_PREFIX, Tracker, ensure_store, operations, tracking_uri
+from orchestrator.tracking import LOCAL_ID_TAG, PLACEHOLDER_PREFIX, Tracker, operations, tracking_uri
 from orchestrator.tracking.spool import Spool
 
 REPO = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(scope="session")
-def store_template(tmp_path_factory) -> Path:
-    """One migrated SQLite store, copied into each workspace: migrating a fresh file takes ~5 s."""
-    ws = tmp_path_factory.mktemp("template")
-    ensure_store(ws, "sqlite:///" + str(ws / "mlflow.db"))
-    return ws / "mlflow.db"
-
-
-def make_workspace(path: Path, template: Path) -> Path:
-    path.mkdir(parents=True, exist_ok=True)
-    shutil.copy(template, path / "mlflow.db")
-    return path
-
-
 @pytest.fixture
-def workspace(tmp_path, store_template, monkeypatch) -> Path:
+def workspace(tmp_path, store, monkeypatch) -> Path:
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
-    return make_workspace(tmp_path / "ws", store_template)
+    return workspace_with_store(tmp_path / "ws", store)
 
 
 def closed_port_uri() -> str:
@@ -226,10 +211,10 @@ def test_offline_is_fast_warns_once_and_spools(tmp_path):
     assert Tracker(ws, uri, warn=warnings.append).spool.pending() == len(lines)
 
 
-def test_sync_creates_runs_and_metrics_exactly_once(tmp_path, store_template):
+def test_sync_creates_runs_and_metrics_exactly_once(tmp_path, store):
     ws, warnings = tmp_path / "ws", []
     parent, child = offline_session(ws, closed_port_uri(), warnings)
-    make_workspace(ws, store_template)
+    workspace_with_store(ws, store)
     uri = tracking_uri(ws)
     tr = Tracker(ws, uri, warn=warnings.append)
     report = tr.sync()
@@ -258,11 +243,11 @@ def test_sync_creates_runs_and_metrics_exactly_once(tmp_path, store_template):
     assert len(warnings) == 1  # only the outage of the offline session
 
 
-def test_interrupted_replay_resumes_without_duplicates(tmp_path, store_template, monkeypatch):
+def test_interrupted_replay_resumes_without_duplicates(tmp_path, store, monkeypatch):
     ws, warnings = tmp_path / "ws", []
     offline_session(ws, closed_port_uri(), warnings)
     journal = (ws / "tracking" / "spool" / "ops.jsonl").read_bytes()
-    make_workspace(ws, store_template)
+    workspace_with_store(ws, store)
     uri = tracking_uri(ws)
 
     # 1. The target fails after three records: the replay stops there and later continues from its cursor.
@@ -300,7 +285,7 @@ def test_interrupted_replay_resumes_without_duplicates(tmp_path, store_template,
     assert c.info.status == "FINISHED"
 
 
-def test_offline_resume_uses_spooled_steps(tmp_path, store_template):
+def test_offline_resume_uses_spooled_steps(tmp_path, store):
     ws, uri, warnings = tmp_path / "ws", closed_port_uri(), []
     tr = Tracker(ws, uri, warn=warnings.append)
     parent = tr.start_pipeline_run("esnet", "p", {}, {})
@@ -322,7 +307,7 @@ def test_offline_resume_uses_spooled_steps(tmp_path, store_template):
     ]
     assert spooled_steps == list(range(15))
 
-    make_workspace(ws, store_template)
+    workspace_with_store(ws, store)
     tr = Tracker(ws, tracking_uri(ws), warn=warnings.append)
     assert tr.sync().remaining == 0
     real = tr.start_stage_run(parent, "esnet", "s", {}, {}, resume_run_id=child)
@@ -432,7 +417,7 @@ def test_concurrent_store_creation(tmp_path, monkeypatch):
     assert len(client.search_runs(["0"])) == 4
 
 
-def test_replay_drops_records_that_can_never_succeed(tmp_path, store_template):
+def test_replay_drops_records_that_can_never_succeed(tmp_path, store):
     ws, warnings = tmp_path / "ws", []
     tr = Tracker(ws, closed_port_uri(), warn=warnings.append)
     run = tr.start_pipeline_run("esnet", "p", {}, {"lr": "0.1"})
@@ -444,7 +429,7 @@ def test_replay_drops_records_that_can_never_succeed(tmp_path, store_template):
     tr.log_metrics(run, {"loss": 1.0}, 0)
     tr.end_run(run, "FINISHED")
     tr.close()
-    make_workspace(ws, store_template)
+    workspace_with_store(ws, store)
     tr = Tracker(ws, tracking_uri(ws), warn=warnings.append)
     report = tr.sync()
     tr.close()

@@ -9,7 +9,6 @@ import hashlib
 import json
 import os
 import re
-import shutil
 import subprocess
 import sys
 from contextlib import closing
@@ -17,6 +16,7 @@ from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
+from helpers.tracking import workspace_with_store
 from mlflow import MlflowClient
 
 from orchestrator.cli import main
@@ -25,7 +25,6 @@ from orchestrator.tracking import (
     EXPERIMENT_KIND_TAG,
     PLACEHOLDER_PREFIX,
     Tracker,
-    ensure_store,
     tracking_uri,
 )
 
@@ -43,19 +42,6 @@ stages:
 """
 
 
-@pytest.fixture(scope="module")
-def template(tmp_path_factory) -> Path:
-    ws = tmp_path_factory.mktemp("template")
-    ensure_store(ws, "sqlite:///" + str(ws / "mlflow.db"))
-    return ws / "mlflow.db"
-
-
-def workspace_from(template: Path, path: Path) -> Path:
-    path.mkdir(parents=True, exist_ok=True)
-    shutil.copy(template, path / "mlflow.db")
-    return path
-
-
 def git(*args, cwd: Path) -> str:
     return subprocess.run(["git", *args], cwd=cwd, capture_output=True, text=True, check=True).stdout.strip()
 
@@ -68,7 +54,7 @@ def head_of(folder: Path) -> str | None:
 
 
 @pytest.fixture(scope="module")
-def finished(tmp_path_factory, template):
+def finished(tmp_path_factory, store):
     """One tiny pipeline run that names no experiment, with MLFLOW_EXPERIMENT_NAME set, in its own git checkout."""
     import torch
 
@@ -76,7 +62,7 @@ def finished(tmp_path_factory, template):
     (repo / "meta.yaml").write_text(PIPELINE)
     git("init", "-q", cwd=repo)
     git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "--allow-empty", "-m", "x", cwd=repo)
-    ws = workspace_from(template, tmp_path_factory.mktemp("ws"))
+    ws = workspace_with_store(tmp_path_factory.mktemp("ws"), store)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
@@ -178,9 +164,9 @@ def test_tracking_and_system_metrics_change_no_stage_key(tmp_path):
 
 # ------------------------------------------------------------------------------------------ tracker level
 @pytest.fixture
-def workspace(tmp_path, template, monkeypatch) -> Path:
+def workspace(tmp_path, store, monkeypatch) -> Path:
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
-    return workspace_from(template, tmp_path / "ws")
+    return workspace_with_store(tmp_path / "ws", store)
 
 
 def test_existing_experiment_without_the_kind_gets_it(workspace):
@@ -225,12 +211,12 @@ def offline_inputs(ws: Path) -> str:
     return run
 
 
-def test_dataset_inputs_replay_after_an_outage(tmp_path, template, monkeypatch):
+def test_dataset_inputs_replay_after_an_outage(tmp_path, store, monkeypatch):
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
     ws = tmp_path / "ws"
     offline_inputs(ws)
     assert '"op":"inputs"' in (ws / "tracking" / "spool" / "ops.jsonl").read_text()
-    workspace_from(template, ws)
+    workspace_with_store(ws, store)
     with closing(Tracker(ws)) as tr:
         report = tr.sync()
     assert report.remaining == 0 and report.ops_dropped == 0
@@ -246,7 +232,7 @@ def test_dataset_inputs_replay_after_an_outage(tmp_path, template, monkeypatch):
 
 
 # ------------------------------------------------------------------------------- sync status, damaged store
-def test_sync_exits_non_zero_while_spooled_and_zero_after_replay(tmp_path, template, monkeypatch):
+def test_sync_exits_non_zero_while_spooled_and_zero_after_replay(tmp_path, store, monkeypatch):
     ws = tmp_path / "ws"
     offline_inputs(ws)
     monkeypatch.setenv("MLFLOW_TRACKING_URI", closed_port_uri())
@@ -254,7 +240,7 @@ def test_sync_exits_non_zero_while_spooled_and_zero_after_replay(tmp_path, templ
     assert result.exit_code == 1, result.output
     assert "still spooled" in result.output and "orchestrate sync" in result.output.splitlines()[-1]
     monkeypatch.delenv("MLFLOW_TRACKING_URI")
-    workspace_from(template, ws)
+    workspace_with_store(ws, store)
     result = CliRunner().invoke(main, ["sync", "--workspace", str(ws)])
     assert result.exit_code == 0, result.output
     assert "0 still spooled" in result.output
@@ -266,9 +252,9 @@ def truncate(db: Path) -> None:
         f.truncate(size // 3)
 
 
-def test_truncated_store_gives_one_clear_line(tmp_path, template, monkeypatch):
+def test_truncated_store_gives_one_clear_line(tmp_path, store, monkeypatch):
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
-    ws = workspace_from(template, tmp_path / "ws")
+    ws = workspace_with_store(tmp_path / "ws", store)
     db = (ws / "mlflow.db").resolve()
     with closing(Tracker(ws)) as tr:  # a store in use, then damaged
         tr.end_run(tr.start_pipeline_run("esnet", "before", {}, {}), "FINISHED")

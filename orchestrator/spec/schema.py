@@ -163,6 +163,17 @@ class PipelineSpec:
         whose stages run no network."""
         return self.model.arch if any(s.uses_network for s in self.stages.values()) else "sgbm"
 
+    def stage_datasets(self, stage: StageSpec) -> list[tuple[str, DatasetSpec, str | None]]:
+        """(field, dataset, split) of each dataset the stage reads: `data`, then `val`; the split is the ref's, or
+        the kind's default when the ref names none."""
+        out = []
+        for field_name in ("data", "val"):
+            ref = getattr(stage.config, field_name, None)
+            if ref is not None:
+                dataset = self.datasets[ref.dataset]
+                out.append((field_name, dataset, dataset.split(ref.split)))
+        return out
+
     def with_seed(self, seed: int) -> PipelineSpec:
         """A copy with another seed (the CLI's repeated `--seed`)."""
         if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:

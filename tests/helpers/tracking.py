@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -36,3 +37,10 @@ def latest_metrics(tracker: Tracker, run_id: str) -> dict[str, float]:
     """MLflow's latest value per key, after sending what the tracker still buffers."""
     tracker.flush()
     return dict(tracker.remote.client().get_run(tracker.remote.real(run_id)).data.metrics)
+
+
+def workspace_with_store(path: Path, store: Path) -> Path:
+    """A workspace folder at `path` holding a copy of the migrated `store` (conftest's `store` fixture)."""
+    path.mkdir(parents=True, exist_ok=True)
+    shutil.copy(store, path / "mlflow.db")
+    return path
