@@ -126,8 +126,8 @@ def run(pipelines, workspace, overrides, seeds, wait, nproc, skip_data_check):
 
     Several pipelines given together run in order and share their common prefixes. Ctrl-C or SIGTERM
     checkpoints the running stage and stops; the same command continues. Every sample of the real datasets is
-    loaded once per workspace before anything is created: a bad one stops here (exit 2) unless the stages
-    reading it skip bad samples.
+    loaded before anything is created (only those changed since an earlier check, from any workspace): a bad one
+    stops here (exit 2) unless the stages reading it skip bad samples.
     """
     from .data import Datasets, check_real_data, record_checks
     from .runner import Runner, plan
@@ -502,12 +502,18 @@ def synth(kind, out, pairs, seed, size):
 @click.argument("kind", type=click.Choice(DATASET_KINDS))
 @click.argument("root", type=click.Path(path_type=Path))
 @click.option("--split", default=None, help="Split to check (default: the kind's first).")
+@click.option("--workers", type=click.IntRange(1, 1024), default=None,
+              help="Processes reading samples (default: the available cores; 1 = in this process).")  # fmt: skip
 @handles_errors
-def check(kind, root, split):
-    """Load every sample of a dataset: counts, disparity ranges, valid-pixel density; exit 2 listing bad files."""
+def check(kind, root, split, workers):
+    """Load every sample of a dataset: counts, disparity ranges, valid-pixel density; exit 2 listing bad files.
+
+    Only samples whose files changed (size, mtime) since an earlier check, or that were bad, are read again: a
+    manifest per dataset root lives in $ESNET_CACHE_DIR, else $XDG_CACHE_HOME/esnet, else ~/.cache/esnet.
+    """
     from .evaluate import check_dataset
 
-    report, bad = check_dataset(kind, root, split)
+    report, bad = check_dataset(kind, root, split, workers)
     click.echo(report)
     if bad:
         for line in bad:

@@ -88,31 +88,22 @@ def require_ground_truth(spec, datasets: Datasets) -> None:
 
 
 def scan(dataset, workers: int | None = None, desc: str | None = None) -> tuple[list[str], list[dict]]:
-    """Load every sample of `dataset` (threads: the decoders release the GIL). Returns the one-line DataError of
-    each bad sample, in index order, and per good sample its disparity range and valid-pixel density."""
+    """Load every sample of `dataset` in this process (threads: the decoders release the GIL), with no manifest.
+    Returns the one-line DataError of each bad sample, in index order, and per good sample its disparity range and
+    valid-pixel density. `orchestrator.datacheck.check` is the parallel, incremental check."""
     import os
     from concurrent.futures import ThreadPoolExecutor
 
-    from esnet.data import DataError
-
-    def load(i: int):
-        try:
-            s = dataset[i]
-        except DataError as exc:
-            return str(exc).splitlines()[0]
-        if "disparity" not in s or not s["valid"].any():
-            return {}
-        d = s["disparity"][s["valid"]]
-        return {"lo": float(d.min()), "hi": float(d.max()), "density": float(s["valid"].mean())}
-
     from esnet.progress import Progress
+
+    from .datacheck import verdict
 
     results = []
     with (
         ThreadPoolExecutor(workers or min(8, os.cpu_count() or 1)) as pool,
         Progress(len(dataset), desc or f"reading {getattr(dataset, 'name', 'data')}", unit="pair") as bar,
     ):
-        for r in pool.map(load, range(len(dataset))):
+        for r in pool.map(lambda i: verdict(dataset, i), range(len(dataset))):
             results.append(r)
             bar.update()
     return [r for r in results if isinstance(r, str)], [r for r in results if isinstance(r, dict)]
@@ -123,7 +114,9 @@ def check_real_data(specs, workspace: Workspace, out=None) -> list[tuple[Path, d
 
     A bad sample raises DataError (one line: the first bad file and its problem) unless every stage that reads
     that split skips bad samples (`on_bad_sample: skip`), which only warns. Validation and evaluation never skip.
-    A split whose fingerprint (Datasets.identity) was checked before in this workspace is not loaded again.
+    A split whose fingerprint (Datasets.identity) was checked before in this workspace is not loaded again; any
+    other is checked by orchestrator.datacheck.check: in worker processes, and reading only the samples whose files
+    changed since a check from any workspace (the user-level manifest).
     Returns the (cache path, result) pairs to record once the workspace exists (`record_checks`).
     """
     from .console import warn
@@ -151,10 +144,11 @@ def check_real_data(specs, workspace: Workspace, out=None) -> list[tuple[Path, d
         except ValueError:
             result = None
         if result is None:
-            if out is not None and len(dataset) >= 500:  # a large one takes a while: say why nothing happens
-                out(f"checking {ds.kind} {where[2]} at {ds.root}: {len(dataset)} pairs (once per workspace)")
-            bad, _ = scan(dataset)
-            result = {"pairs": len(dataset), "bad": bad}
+            from .datacheck import Source, check
+
+            # A large one takes a while: `out` hears what is read (and why nothing else happens) and the summary.
+            source = Source.of(ds.kind, ds.root, where[2], ds.build_kwargs())
+            result = {"pairs": len(dataset), "bad": check(source, dataset=dataset, out=out).bad}
             todo.append((cache, result))
         bad = result["bad"]
         if not bad:

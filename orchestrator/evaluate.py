@@ -131,17 +131,21 @@ def predict_pair(checkpoint: Path, left: Path, right: Path, out: Path, device: s
     return d
 
 
-def check_dataset(kind: str, root: Path, split: str | None) -> tuple[str, list[str]]:
-    from .data import scan
+def check_dataset(kind: str, root: Path, split: str | None, workers: int | None = None) -> tuple[str, list[str]]:
+    """`orchestrate data check`: the report (pairs, bad count, disparity range, the check's summary line) and the
+    one-line problem of each bad sample. Only samples whose files changed since the last check are read."""
+    from .datacheck import Source, check
 
     dataset = build_dataset(kind, root, split)
-    bad, good = scan(dataset)
+    report = check(Source.of(kind, root, split), dataset=dataset, workers=workers)
+    bad = report.bad
     lines = [f"{kind} at {root} (split {split or 'default'}): {len(dataset)} pairs, {len(bad)} bad"]
-    good = [g for g in good if g]  # {}: a pair without ground truth, or with no valid pixel
+    good = [g for g in report.stats if g]  # {}: a pair without ground truth, or with no valid pixel
     if not dataset.has_ground_truth:
         lines.append("no ground truth (no disparity files): fit for pretrain and predictions, not for scores")
     elif good:
         lo, hi = min(g["lo"] for g in good), max(g["hi"] for g in good)
         density = np.mean([g["density"] for g in good])
         lines.append(f"disparity {lo:.2f}..{hi:.2f} px, valid pixels {100 * density:.1f}% on average")
+    lines.append(report.summary())
     return "\n".join(lines), bad

@@ -5,6 +5,14 @@ import pytest
 from esnet.data.synthetic import generate
 
 
+@pytest.fixture(autouse=True)
+def esnet_cache(tmp_path_factory, monkeypatch):
+    """Data-check manifests (orchestrator.datacheck) go to a folder of each test's own, never to ~/.cache."""
+    path = tmp_path_factory.mktemp("esnet-cache")
+    monkeypatch.setenv("ESNET_CACHE_DIR", str(path))
+    return path
+
+
 @pytest.fixture(scope="session")
 def sf_root(tmp_path_factory):
     root = tmp_path_factory.mktemp("sf")
