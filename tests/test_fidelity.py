@@ -254,3 +254,17 @@ def test_pretrain_from_trained_weights_adapts_with_frozen_batchnorm(tmp_path):
     assert stages["pre"].config.batchnorm == "train"  # the paper's pre-training from scratch
     assert stages["adapt"].config.batchnorm == "frozen"  # adaptation of trained weights
     assert stages["adapt_bn"].config.batchnorm == "train"  # a stage's own value wins
+
+
+def test_frozen_batchnorm_stays_frozen_through_validations_inside_a_round(tmp_path, sf_root):
+    # Validation (here after every step) puts the network in eval mode and back: the BatchNorms must come back
+    # frozen, not training, or the steps after the first validation would move their running statistics.
+    config = TRAIN | {"batchnorm": "frozen", "runtime": {**TRAIN["runtime"], "val_every": 1}}
+    ctx = context(tmp_path, sf_root, config=config)
+    result = get_kind("train").run(ctx)
+    assert len([k for _, k, _ in ctx.metrics if k == "val/epe"]) == 7
+    state = weights(result.checkpoint)
+    means = [v for k, v in state.items() if k.endswith("running_mean")]
+    variances = [v for k, v in state.items() if k.endswith("running_var")]
+    assert means and all(torch.equal(m, torch.zeros_like(m)) for m in means)  # BatchNorm's initial statistics
+    assert all(torch.equal(v, torch.ones_like(v)) for v in variances)

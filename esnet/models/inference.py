@@ -27,19 +27,21 @@ def predict(model: StereoNet, left: torch.Tensor, right: torch.Tensor) -> Predic
     """Run `model` in eval mode on ImageNet-normalised (B, 3, H, W) views of any H and W.
 
     Pads bottom and right with edge replication to the next multiple of 64 (edge values keep the border
-    statistics closer to the image than zeros) and crops the result back to H x W. Restores the train/eval mode.
+    statistics closer to the image than zeros) and crops the result back to H x W. Restores every module's
+    train/eval mode (a training loop may hold some modules, e.g. frozen BatchNorm, in eval mode).
     """
     check_inputs(left, right)
     h, w = left.shape[-2:]
     pad = (0, -w % MULTIPLE, 0, -h % MULTIPLE)
     if any(pad):
         left, right = F.pad(left, pad, mode="replicate"), F.pad(right, pad, mode="replicate")
-    was_training = model.training
+    modes = [(m, m.training) for m in model.modules()]
     model.eval()
     try:
         out = model(left, right)
     finally:
-        model.train(was_training)
+        for m, training in modes:
+            m.training = training
     disparity = out.disparity[..., :h, :w]
     mask = None if out.mask_logits is None else torch.sigmoid(out.mask_logits[0][..., :h, :w])
     return Prediction(disparity=disparity, visibility=mask)
