@@ -67,14 +67,10 @@ def require_ground_truth(spec, datasets: Datasets) -> None:
     from .spec import SpecError
 
     for st in spec.stages.values():
-        for field_name in ("data", "val"):
-            ref = getattr(st.config, field_name, None)
-            if ref is None or not (field_name == "val" or st.kind in NEEDS_GROUND_TRUTH):
+        for field_name, ds, split in spec.stage_datasets(st):
+            if not (field_name == "val" or st.kind in NEEDS_GROUND_TRUTH) or ds.synthetic is not None:
                 continue
-            ds = spec.datasets[ref.dataset]
-            if ds.synthetic is not None:
-                continue
-            dataset = datasets.build(ds, ref.split)
+            dataset = datasets.build(ds, split)
             if not dataset.has_ground_truth:
                 article = "an" if st.kind[0] in "aeiou" else "a"
                 why = f"{article} {st.kind} stage needs it"
@@ -85,28 +81,6 @@ def require_ground_truth(spec, datasets: Datasets) -> None:
                     f"stage '{st.name}' field '{field_name}': {ds.kind} dataset '{ds.name}' at {ds.root} has no "
                     f"ground truth (no disparity files), and {why} (add them: {dataset.layout})",
                 )
-
-
-def scan(dataset, workers: int | None = None, desc: str | None = None) -> tuple[list[str], list[dict]]:
-    """Load every sample of `dataset` in this process (threads: the decoders release the GIL), with no manifest.
-    Returns the one-line DataError of each bad sample, in index order, and per good sample its disparity range and
-    valid-pixel density. `orchestrator.datacheck.check` is the parallel, incremental check."""
-    import os
-    from concurrent.futures import ThreadPoolExecutor
-
-    from esnet.progress import Progress
-
-    from .datacheck import verdict
-
-    results = []
-    with (
-        ThreadPoolExecutor(workers or min(8, os.cpu_count() or 1)) as pool,
-        Progress(len(dataset), desc or f"reading {getattr(dataset, 'name', 'data')}", unit="pair") as bar,
-    ):
-        for r in pool.map(lambda i: verdict(dataset, i), range(len(dataset))):
-            results.append(r)
-            bar.update()
-    return [r for r in results if isinstance(r, str)], [r for r in results if isinstance(r, dict)]
 
 
 def check_real_data(specs, workspace: Workspace, out=None) -> list[tuple[Path, dict]]:

@@ -57,16 +57,15 @@ def test_an_evaluate_stage_reports_pairs(tmp_path, sf_root, monkeypatch):
 
 
 def test_world_generation_and_data_checks_report_progress(tmp_path, monkeypatch):
-    from esnet.data import SceneFlow
     from esnet.data.synthetic import generate
-    from orchestrator.data import scan
+    from orchestrator.datacheck import Source, check
 
     log = tmp_path / "stderr.log"
     monkeypatch.setenv("ESNET_PROGRESS_EVERY", "0")
     with open(log, "w") as f:
         monkeypatch.setattr(sys, "stderr", f)
         generate("sceneflow", tmp_path / "sf", pairs=3, size=(128, 64), test_pairs=2, workers=1, progress=True)
-        scan(SceneFlow(tmp_path / "sf", "train"))
+        check(Source.of("sceneflow", tmp_path / "sf", "train"), workers=1)
     text = log.read_text()
     assert re.search(r"^generating sceneflow world: (\d+)/\1 \(100 %\), .* done in", text, re.M)
     assert re.search(r"^reading sceneflow: 3/3 \(100 %\), [\d.]+ pair/s, done in", text, re.M)
