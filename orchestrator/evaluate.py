@@ -91,25 +91,24 @@ def evaluate_checkpoint(
         produced = predictions(load_model(checkpoint, map_location=dev), dataset, dev, max_pairs, protocol)
     pairs, results = [], []
     total = len(dataset) if max_pairs is None else min(max_pairs, len(dataset))
-    bar = Progress(total, f"evaluating {kind}", unit="pair")
-    for i, r in enumerate(produced):
-        bar.update()
-        results.append(r)
-        if visualize is not None:
-            visualize_pair(r, visualize, i)
-        entry = {"id": r.sample["id"]}
-        if "disparity" in r.sample and protocol == "authors":
-            a = AuthorsMetrics(1)
-            a.update(r.disparity, r.sample["disparity"], r.sample["valid"])
-            entry.update(a.compute())
-        elif "disparity" in r.sample:
-            m = DisparityMetrics()
-            m.update(r.disparity, r.sample["disparity"], r.sample["valid"], r.sample.get("fg"))
-            entry.update(m.compute())
-        pairs.append(entry)
-        if save_predictions is not None:
-            save_prediction(save_predictions, r.sample["id"], i, kind, r.disparity, prediction_format)
-    bar.close()
+    with Progress(total, f"evaluating {kind}", unit="pair") as bar:
+        for i, r in enumerate(produced):
+            bar.update()
+            results.append(r)
+            if visualize is not None:
+                visualize_pair(r, visualize, i)
+            entry = {"id": r.sample["id"]}
+            if "disparity" in r.sample and protocol == "authors":
+                a = AuthorsMetrics(1)
+                a.update(r.disparity, r.sample["disparity"], r.sample["valid"])
+                entry.update(a.compute())
+            elif "disparity" in r.sample:
+                m = DisparityMetrics()
+                m.update(r.disparity, r.sample["disparity"], r.sample["valid"], r.sample.get("fg"))
+                entry.update(m.compute())
+            pairs.append(entry)
+            if save_predictions is not None:
+                save_prediction(save_predictions, r.sample["id"], i, kind, r.disparity, prediction_format)
     metrics = score(results, protocol=protocol, kind=kind)
     shown = None if checkpoint is None else str(checkpoint)
     report = {"checkpoint": shown, "method": method, "data": data, "metrics": metrics, "pairs": pairs}
