@@ -48,7 +48,6 @@ class Progress:
         self.total, self.desc, self.n, self.unit = int(total), desc, int(initial), unit
         self.stream = stream if stream is not None else sys.stderr
         self.every = default_every() if every is None else float(every)
-        self.enabled = enabled
         self.postfix: dict[str, object] = {}
         tty = enabled and hasattr(self.stream, "isatty") and self.stream.isatty()
         self._bar = tqdm(total=total, initial=initial, desc=desc, unit=unit, dynamic_ncols=True, file=self.stream,
