@@ -4,12 +4,18 @@ from __future__ import annotations
 
 import errno
 import os
+import threading
 from collections.abc import Callable
 from pathlib import Path
 
 
 class DiskFullError(OSError):
     """No space left while writing; the previous version of the file is intact."""
+
+
+def temp_path(path: Path) -> Path:
+    """A temp name beside `path`, unique to this process and thread (the Ray executor's runner writes from threads)."""
+    return path.with_name(f".{path.name}.tmp-{os.getpid()}-{threading.get_ident()}")
 
 
 def fsync_dir(path: str | os.PathLike) -> None:
@@ -32,7 +38,7 @@ def atomic_write_bytes(
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp = temp_path(path)
     try:
         with open(tmp, "wb") as f:
             f.write(data)

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from esnet.fileio import atomic_write_bytes
+from esnet.fileio import atomic_write_bytes, temp_path
 from stages import faults
 from stages.base import FINAL_CHECKPOINT
 
@@ -227,7 +227,7 @@ class Workspace:
         """The workspace's random id, created on first use (by whichever process links its file first)."""
         path = self.root / "workspace-id"
         if not path.exists():
-            tmp = path.with_name(f".workspace-id.tmp-{os.getpid()}")
+            tmp = temp_path(path)
             tmp.write_text(uuid.uuid4().hex + "\n")
             try:
                 os.link(tmp, path)  # atomic and exclusive: two processes creating it at once agree on one id
