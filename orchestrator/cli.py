@@ -521,5 +521,29 @@ def check(kind, root, split, workers):
         sys.exit(EXIT_BAD_INPUT)
 
 
+@main.command()
+@click.argument("search_file", type=click.Path(dir_okay=False))
+@workspace_option
+@click.option("--full", is_flag=True, help="Also run every candidate to the full budget: is the search's winner "
+              "the full-budget one, and the compute saved, measured rather than estimated.")  # fmt: skip
+@click.option("--wait", is_flag=True, help="Wait for locks held by another process instead of refusing.")
+@click.option("--skip-data-check", is_flag=True, help="As for `orchestrate run`.")
+@click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
+              help="What runs each rung's pipelines, as for `orchestrate run`.")  # fmt: skip
+@click.option("--address", metavar="ADDR", default=None, help="With --executor ray: the cluster (host:port, 'auto').")
+@handles_errors
+def search(search_file, workspace, full, wait, skip_data_check, executor, address):
+    """Successive halving over candidate schedules (SEARCH_FILE: `candidates`, `metric`, `eta`, `budgets`; see
+    orchestrator/spec/search.py): every candidate at the first budget, the best 1/eta continued from their
+    checkpoints at the next, ...; the last rung, at the full budget, names the winner. Each rung's pipelines are
+    written to <workspace>/search/<name>/rung-<r>/ (for `compare`) and run as `run` runs them; prints each
+    rung's table, the winner and the compute against every candidate run whole. Rerun to continue."""
+    from .search import search_command
+
+    if address is not None and executor != "ray":
+        _fail(EXIT_BAD_INPUT, "--address names a Ray cluster: use it with --executor ray")
+    search_command(search_file, workspace, full, wait, skip_data_check, executor, address, click.echo)
+
+
 if __name__ == "__main__":
     main()

@@ -16,6 +16,12 @@ from typing import Any, ClassVar, Protocol
 from .config import DataRef, ModelConfig, StageConfig
 
 FINAL_CHECKPOINT = "final.pt"  # the file name of a stage's final checkpoint in its folder (StageContext.final)
+# A stage ended early by `stop_at` keeps its training state there (work_dir / STOP_STATE) once done: the same stage
+# with a later `stop_at` (or none) continues from it instead of from the start (orchestrator.search seeds it).
+STOP_STATE = "stop-state.ckpt"
+# `select: best_val`: the best validation's weights so far (work_dir / BEST_CHECKPOINT); the training state names
+# its step, so whoever seeds a stage with a STOP_STATE copies this file beside it.
+BEST_CHECKPOINT = "best.pt"
 
 
 @dataclass

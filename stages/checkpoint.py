@@ -9,13 +9,15 @@ from __future__ import annotations
 
 import hashlib
 import io
+import os
 import re
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 
 import torch
 
-from esnet.fileio import DiskFullError, atomic_write_bytes
+from esnet.fileio import DiskFullError, atomic_write_bytes, temp_path
 
 from . import faults
 
@@ -103,6 +105,20 @@ class CheckpointStore:
         # Temp files of writes that a kill interrupted before their rename: never read, only disk space.
         for tmp in self.folder.glob(".state-*.ckpt.tmp-*") if self.folder.is_dir() else ():
             tmp.unlink(missing_ok=True)
+
+
+def keep_copy(path: Path | None, dest: Path) -> None:
+    """Publish `path` (a checkpoint, never rewritten in place: saves replace files) also as `dest`, atomically: a
+    hard link where the file system has them, else a copy. Nothing for None (a DDP rank that saves nothing)."""
+    if path is None:
+        return
+    tmp = temp_path(dest)
+    tmp.unlink(missing_ok=True)
+    try:
+        os.link(path, tmp)
+    except OSError:
+        shutil.copyfile(path, tmp)
+    os.replace(tmp, dest)
 
 
 def _checkpoint_written() -> None:

@@ -61,6 +61,11 @@ class _Optimisation(_DataFields):
     # Ours: `frozen` keeps every BatchNorm on its running statistics while the weights train (for adapting a
     # trained network with small batches, where per-batch statistics are noise); `train` is the authors'.
     batchnorm: Literal["train", "frozen"] = "train"
+    # Ours (schedule search, a budget): end the stage after this global iteration. The LR schedule and everything
+    # else follow the full declared length, so the stage run to `stop_at` is a bitwise prefix of the longer one;
+    # its training state at `stop_at` stays beside final.pt (stages.base.STOP_STATE) for a longer budget to
+    # continue. Unset, it leaves the stage's key as it was before the field existed.
+    stop_at: Annotated[int, Field(ge=1, le=100_000_000)] | None = None
 
     @model_validator(mode="after")
     def _best_needs_val(self):
@@ -74,6 +79,17 @@ class _Optimisation(_DataFields):
         if crop[0] % 64 or crop[1] % 64:
             raise ValueError(f"crop {list(crop)} must be multiples of 64 (the network's stride), e.g. [256, 512]")
         return crop
+
+    def key_fields(self) -> dict:
+        out = super().key_fields()
+        if self.stop_at is None:  # the keys of whole stages stay what they were before `stop_at`
+            del out["stop_at"]
+        return out
+
+    def total_iterations(self) -> int | None:
+        """The stage's length in iterations when its config alone tells (rounds counted in iterations); None when
+        a round counts epochs (the length then depends on the data)."""
+        return None
 
 
 class TrainConfig(_Optimisation):
@@ -110,6 +126,10 @@ class TrainConfig(_Optimisation):
         if self.rounds is not None:
             return list(self.rounds)
         return preset_rounds(self.preset, self.iterations_per_round)
+
+    def total_iterations(self) -> int | None:
+        rounds = self.resolved_rounds()
+        return sum(r.iterations for r in rounds) if all(r.iterations is not None for r in rounds) else None
 
     def resolved_lr(self) -> float:
         if self.lr is not None:
@@ -163,6 +183,9 @@ class PretrainConfig(_Optimisation):
         if self.epochs is not None and self.iterations is not None:
             raise ValueError("give one of `epochs` or `iterations`, not both")
         return self
+
+    def total_iterations(self) -> int | None:
+        return self.iterations
 
     def as_round(self) -> Round:
         """Pre-training as a single round (weights unused by the photometric loss)."""

@@ -3,6 +3,10 @@
 Resume contract: a checkpoint after global step S holds the model, the optimiser, the position (round, iteration
 within the round, global step), the RNG states and the compute seconds so far. Batches are a pure function of the
 position (stages.batches), so a stage restarted from S replays S+1.. exactly as an uninterrupted run would.
+
+`stop_at` (a budget) ends the stage after that global step with the LR schedule of the full length: its training
+state there (taken before the stage's end work: precise BN, the last validation) is kept as STOP_STATE, so the
+same stage with a later `stop_at`, started from that state, computes bitwise what one uninterrupted run computes.
 """
 
 from __future__ import annotations
@@ -10,6 +14,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import torch
 from torch import nn
@@ -18,8 +23,9 @@ from esnet.data import TrainTransform
 from esnet.models import build_model, read_checkpoint, save_model
 from esnet.progress import Progress
 
-from .base import StageContext, StageResult, StageStopped
+from .base import BEST_CHECKPOINT, STOP_STATE, StageContext, StageResult, StageStopped
 from .batches import Augmented, Plan, epoch_batches, loader
+from .checkpoint import keep_copy
 from .config import Round
 from .evaluation import validate
 from .runtime import autocast, rng_state, set_rng_state, set_up
@@ -99,7 +105,7 @@ def run_training(
     data = Augmented(raw, transform, cfg.on_bad_sample)
     val = ctx.dataset(cfg.val) if cfg.val is not None else None
     model.per_view_norm = cfg.view_batchnorm == "per_view"
-    select = _Selection(cfg, val, ctx.work_dir / "best.pt") if cfg.select == "best_val" else None
+    select = _Selection(cfg, val, ctx.work_dir / BEST_CHECKPOINT) if cfg.select == "best_val" else None
 
     pos, seconds, skipped = Position(), 0.0, 0
     if state is not None:
@@ -111,10 +117,16 @@ def run_training(
             select.best = state.get("best")
     final_metrics: dict[str, float] = {}
     lead = ctx.rank == 0
+    lengths = [_round_length(r, data, cfg.batch_size, cfg.drop_last) for r in rounds]
+    stop_at = getattr(cfg, "stop_at", None)
+    if stop_at is not None and stop_at > sum(lengths):
+        raise ValueError(f"stop_at {stop_at} is beyond the stage's {sum(lengths)} iterations (use 1..{sum(lengths)})")
+    end = stop_at if stop_at is not None else sum(lengths)
+    truncated = end < sum(lengths)
 
-    def checkpoint() -> None:
+    def checkpoint() -> Path | None:
         if lead:
-            ctx.save_checkpoint(
+            return ctx.save_checkpoint(
                 {
                     "model": model.state_dict(),
                     "optimizer": optimiser.state_dict(),
@@ -129,6 +141,7 @@ def run_training(
                 },
                 pos.step,
             )
+        return None
 
     def log_validation(step: int) -> dict[str, float]:
         metrics = validate(model, val, device, cfg.val_pairs)
@@ -138,7 +151,7 @@ def run_training(
 
     started = time.perf_counter()
     bar = Progress(
-        sum(_round_length(r, data, cfg.batch_size, cfg.drop_last) for r in rounds),
+        end,
         ctx.name,
         initial=pos.step,
         enabled=lead and rt.progress,
@@ -153,8 +166,8 @@ def run_training(
     with bar:
         for r in range(pos.round, len(rounds)):
             rnd = rounds[r]
-            plan = Plan(ctx.seed, r, len(data), cfg.batch_size, _round_length(rnd, data, cfg.batch_size, cfg.drop_last),
-                        ctx.rank, ctx.world_size, cfg.drop_last)  # fmt: skip
+            plan = Plan(ctx.seed, r, len(data), cfg.batch_size, lengths[r], ctx.rank, ctx.world_size,
+                        cfg.drop_last)  # fmt: skip
             if cfg.optimizer_state == "restart" and r > first_round:
                 optimiser = _optimiser(net, cfg, lr)
             meter = _Meter()
@@ -162,7 +175,7 @@ def run_training(
                 saved = state.get("meter") or {}  # absent in checkpoints of earlier versions
                 meter.sums, meter.count = dict(saved.get("sums", {})), int(saved.get("count", 0))
             state = None
-            if pos.iteration < plan.total:
+            if pos.iteration < plan.total and pos.step < end:
                 _train_mode(net, cfg.batchnorm)
                 for batch in loader(data, plan, pos.iteration, rt.num_workers):
                     epoch = plan.epoch_of(pos.iteration)
@@ -208,14 +221,21 @@ def run_training(
                     if _stop_requested(ctx, device):
                         checkpoint()
                         raise StageStopped(f"stage {ctx.name} stopped at step {pos.step}; its checkpoint is saved")
-            if r == len(rounds) - 1 and cfg.bn_recalibrate:
+                    if pos.step >= end:
+                        break
+            stopping = truncated and pos.step >= end
+            if stopping and lead:  # the state a longer budget continues from, before the end work changes BN
+                keep_copy(checkpoint(), ctx.work_dir / STOP_STATE)
+            if (r == len(rounds) - 1 or stopping) and cfg.bn_recalibrate:
                 calib = Plan(ctx.seed, len(rounds), len(data), cfg.batch_size, cfg.bn_recalibrate, ctx.rank,
                              ctx.world_size)  # fmt: skip
                 _recalibrate_batchnorm(model, data, calib, rt.num_workers, device, cfg.amp)
             if val is not None and lead:
                 final_metrics = log_validation(pos.step)
-                if select is not None:
-                    select.consider(final_metrics, model, ctx, pos.step)
+                if select is not None:  # at a stop, best.pt stays the one the kept state knows
+                    select.consider(final_metrics, model, ctx, pos.step, save=not stopping)
+            if stopping:
+                break
             pos.round, pos.iteration = r + 1, 0
 
     seconds += time.perf_counter() - started
@@ -224,7 +244,8 @@ def run_training(
         if select is not None:
             # The best validation's weights are handed on; the last ones stay beside them as last.pt.
             save_model(model, ctx.work_dir / "last.pt", stage=ctx.name, seed=ctx.seed, steps=pos.step)
-            model.load_state_dict(read_checkpoint(select.path)["state_dict"])
+            if not select.best.get("current"):  # the weights in memory are the best ones (a stop's last validation)
+                model.load_state_dict(read_checkpoint(select.path)["state_dict"])
             final_metrics = select.best["metrics"]
         path = save_model(model, ctx.final, stage=ctx.name, seed=ctx.seed, steps=pos.step)
     metrics = {f"val_{k}": v for k, v in final_metrics.items()}
@@ -291,11 +312,16 @@ class _Selection:
         self.path = path
         self.best: dict | None = None
 
-    def consider(self, metrics: dict[str, float], model: nn.Module, ctx: StageContext, step: int) -> None:
+    def consider(
+        self, metrics: dict[str, float], model: nn.Module, ctx: StageContext, step: int, save: bool = True
+    ) -> None:
+        """`save=False` (the last validation of a stage ended by `stop_at`): the weights stay in memory, marked
+        `current`, and `path` keeps the best that the kept training state names."""
         value = metrics[self.metric]
         if self.best is None or value < self.best["value"]:
-            save_model(model, self.path, stage=ctx.name, seed=ctx.seed, steps=step)
-            self.best = {"value": value, "step": step, "metrics": dict(metrics)}
+            if save:
+                save_model(model, self.path, stage=ctx.name, seed=ctx.seed, steps=step)
+            self.best = {"value": value, "step": step, "metrics": dict(metrics), **({} if save else {"current": True})}
 
 
 def _to_device(batch: dict, device: torch.device) -> dict:

@@ -113,6 +113,7 @@ def _stage(
         ref = getattr(config, field_name, None)
         if ref is not None:
             _check_ref(name, kind, field_name, ref, fields[field_name].at, datasets)
+    _check_stop_at(name, config, fields)
     if getattr(config, "protocol", "devkit") == "authors":
         from esnet.protocols import AUTHORS_KINDS
 
@@ -147,6 +148,19 @@ def _stage(
             )
         checkpoint, sha = _checkpoint_file(name, fields["from_checkpoint"])
     return StageSpec(name, kind, upstream, config, node.place.line, node.place, from_at, checkpoint, sha, checkpoint_at)
+
+
+def _check_stop_at(stage: str, config, fields: dict[str, _Node]) -> None:
+    """`stop_at` within the stage's length, where its config alone gives the length (rounds counted in epochs are
+    checked when the stage starts, against its data)."""
+    stop_at = getattr(config, "stop_at", None)
+    total = config.total_iterations() if stop_at is not None else None
+    if total is not None and stop_at > total:
+        raise SpecError(
+            fields["stop_at"].at,
+            f"stage '{stage}': stop_at {stop_at} is beyond the stage's {total} iterations "
+            f"(give 1..{total}, or remove `stop_at` to run the whole stage)",
+        )
 
 
 def _checkpoint_file(stage: str, node: _Node) -> tuple[Path, str]:
