@@ -264,8 +264,10 @@ def test_cli_evaluate_scores_a_checkpoint_and_writes_what_was_asked(tmp_path, sf
 
 
 def test_every_shipped_pipeline_plans_and_the_study_shares_its_prefixes(tmp_path):
-    """All of pipelines/ loads; the study's schedules reuse its ablation's stages (docs/results.md counts on it)."""
-    shipped = sorted(p for p in (ROOT / "pipelines").rglob("*.yaml") if "base" not in p.parts and p.name != "base.yaml")
+    """All of pipelines/ loads; the study's schedules reuse its ablation's stages (docs/results.md counts on it).
+    pipelines/search/*.yaml are search files (`orchestrate search`, tests/test_search.py); their candidates plan."""
+    shipped = sorted(p for p in (ROOT / "pipelines").rglob("*.yaml")
+                     if "base" not in p.parts and p.name != "base.yaml" and p.parent.name != "search")  # fmt: skip
     result = CliRunner().invoke(main, ["plan", *map(str, shipped), "--workspace", str(tmp_path / "w")])
     assert result.exit_code == 0, result.output
     study = sorted((ROOT / "pipelines" / "study").rglob("*/*.yaml"))

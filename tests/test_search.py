@@ -261,6 +261,17 @@ def test_extension_gives_the_weights_of_the_full_budget_from_scratch(searched, s
     assert row.record.metrics["eval/epe"] == fresh.metrics["eval/epe"]
 
 
+def test_the_shipped_demo_search_has_six_candidates_that_share_prefixes():
+    from orchestrator.spec.search import load_search
+
+    search = load_search(ROOT / "pipelines" / "search" / "demo.yaml")
+    assert len(search.candidates) == 6 and search.budgets == (0.25, 0.5, 1.0) and search.eta == 2
+    keys = [stage_keys(c.spec, plan_identity, "v") for c in search.candidates]
+    assert len({k for ks in keys for k in ks.values()}) < sum(len(ks) for ks in keys)  # shared prefixes
+    assert {n: st.config.stop_at for n, st in search.derive(search.candidates[0], 0.25, 0).stages.items()
+            if st.trains} == {"sf": 75, "k": 38}  # fmt: skip
+
+
 # ------------------------------------------------------------------------------------------------ bad files
 BAD = {
     "unknown key": ("name: s\nmetric: eval/epe\nbudgets: [0.5, 1.0]\netta: 2\ncandidates: [{smoke}/sf_k.yaml, "
