@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 TORCH_PIN := torch==2.13.0
-EXTRAS := dev,export
+EXTRAS := dev,export,ray
 # The lock file of this Python (make lock refreshes it); without one, pip resolves pyproject's ranges.
 PYVER := $(shell $(PY) -c 'import sys; print(f"{sys.version_info[0]}{sys.version_info[1]}")')
 LOCK := requirements/lock-py$(PYVER).txt

@@ -32,9 +32,10 @@ def _fail(code: int, message: str) -> None:
 
 def _bad_input_types() -> tuple[type, ...]:
     """Exception types that mean bad input (esnet.errors imports nothing heavy: no torch here)."""
+    from .ray_executor import ExecutorError
     from .spec import SpecError
 
-    return (SpecError, DataError, CheckpointLoadError)
+    return (SpecError, DataError, CheckpointLoadError, ExecutorError)
 
 
 def handles_errors(fn):
@@ -120,8 +121,12 @@ def main(ctx: click.Context, workspace: Path | None) -> None:
 @click.option("--nproc", type=click.IntRange(1, 1024), default=1, help="Run training stages under DDP (torchrun).")
 @click.option("--skip-data-check", is_flag=True,
               help="Do not load every sample of real datasets first (bad ones then follow on_bad_sample).")  # fmt: skip
+@click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
+              help="local: one stage after another, here. ray: each stage a Ray task, several at once.")  # fmt: skip
+@click.option("--address", metavar="ADDR", default=None,
+              help="With --executor ray: the cluster (host:port, 'auto'); default: start Ray here.")  # fmt: skip
 @handles_errors
-def run(pipelines, workspace, overrides, seeds, wait, nproc, skip_data_check):
+def run(pipelines, workspace, overrides, seeds, wait, nproc, skip_data_check, executor, address):
     """Run pipelines: done stages are skipped, stages done by another schedule reused, interrupted ones resumed.
 
     Several pipelines given together run in order and share their common prefixes. Ctrl-C or SIGTERM
@@ -133,6 +138,8 @@ def run(pipelines, workspace, overrides, seeds, wait, nproc, skip_data_check):
     from .runner import Runner, plan
     from .store import Workspace, workspace_path
 
+    if address is not None and executor != "ray":
+        _fail(EXIT_BAD_INPUT, "--address names a Ray cluster: use it with --executor ray")
     specs = load_pipelines(pipelines, overrides, seeds)
     root = workspace_path(workspace)
     for spec in specs:  # real data must be readable before anything is created
@@ -146,7 +153,9 @@ def run(pipelines, workspace, overrides, seeds, wait, nproc, skip_data_check):
 
         return Tracker(ws.root).open()  # connects and replays what an earlier run spooled
 
-    Runner(ws, make_tracker, ["orchestrate", *sys.argv[1:]], wait=wait, nproc=nproc).run(specs)
+    runner = Runner(ws, make_tracker, ["orchestrate", *sys.argv[1:]], wait=wait, nproc=nproc, executor=executor,
+                    address=address)  # fmt: skip
+    runner.run(specs)
     click.echo(f"done; compare with: orchestrate compare {' '.join(pipelines)}" + _ws_flag(workspace))
 
 

@@ -6,6 +6,11 @@ State of a stage, by its key's folder in the workspace:
   run      nothing yet
 A pipeline run is one MLflow parent run per (pipeline, seed) with one child run per stage; an interrupted
 pipeline run continues its parent run and its stages' child runs.
+
+Executors: `local` runs the stages one after another in this process (a DDP stage under torchrun). `ray` hands
+each stage's computation to Ray (orchestrator.ray_executor) and runs the pipelines, and the stages of a pipeline
+whose upstream is done, in threads of this process: everything else (plan, locks, records, MLflow) is the same
+code. Threads needing the same stage key take turns (`_claim`): the first runs it, the others reuse it.
 """
 
 from __future__ import annotations
@@ -16,11 +21,15 @@ import shlex
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterable
+from concurrent.futures import Future, ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 
 from stages import StageStopped, faults, get_kind
+from stages.traits import TRAINS
 
 from . import __version__
 from .context import StopFlag, build_context, warn
@@ -137,27 +146,54 @@ class Runner:
     nproc: int = 1
     stop: StopFlag = field(default_factory=StopFlag)
     out: Callable[[str], None] = print
+    executor: str = "local"  # or "ray"
+    address: str | None = None  # the Ray cluster (None: start one on this machine)
 
     _tracker: object | None = None
+    _ray: object | None = None  # the RayExecutor while `run` uses one
+    _claims: dict = field(default_factory=dict)
+    _claims_guard: threading.Lock = field(default_factory=threading.Lock)
 
     @property
     def tracker(self):
-        if self._tracker is None:
-            self._tracker = self.make_tracker()
+        with self._claims_guard:
+            if self._tracker is None:
+                tracker = self.make_tracker()
+                self._tracker = _Serialized(tracker) if self.executor == "ray" else tracker
         return self._tracker
 
     def run(self, specs: Iterable[PipelineSpec]) -> list[PipelineRecord]:
+        specs = list(specs)
         summaries = []
         try:
             with _signals(self.stop):
-                for spec in specs:
+                if self.executor == "ray":
+                    summaries = self._run_on_ray(specs)
+                for spec in specs if self.executor == "local" else ():
                     if self.stop.is_set():
                         raise Stopped(f"stopped before {spec.name}; continue with: {self.continue_hint()}")
                     summaries.append(self.run_pipeline(spec))
         finally:
             if self._tracker is not None:
                 self._tracker.close()
+            if self._ray is not None:
+                self._ray.stop()
+                self._ray = None
         return summaries
+
+    def _run_on_ray(self, specs: list[PipelineSpec]) -> list[PipelineRecord]:
+        """Every pipeline in a thread of its own; the first failure is raised once all have ended."""
+        from .ray_executor import RayExecutor
+
+        self._ray = RayExecutor(self.address).start()
+        for spec in specs:  # a stage no node can hold is refused before anything is created
+            for st in spec.stages.values():
+                self._ray.check_fits(f"stage {st.name} of {spec.name}", *self._ray_resources(st)[1:])
+        with ThreadPoolExecutor(max_workers=max(1, len(specs)), thread_name_prefix="pipeline") as pool:
+            futures = [pool.submit(self.run_pipeline, spec) for spec in specs]
+            _wait_all(futures)
+        _raise_first(futures, f"stopped; continue with: {self.continue_hint()}")
+        return [f.result() for f in futures]
 
     def continue_hint(self) -> str:
         return shlex.join(self.command)
@@ -228,18 +264,16 @@ class Runner:
             ws.write_pipeline_record(spec.name, spec.seed, record)
             self.out(f"{label}: {len(stages)} stages")
             status = RunStatus.FAILED
+            box = [record]  # the record as stages finish (threads under the Ray executor)
             try:
-                for i, p in enumerate(stages, 1):
-                    if self.stop.is_set():  # a signal during a stage that does not check it, or a hand-over
-                        raise Stopped(label)
-                    entry = self._run_stage(spec, p, datasets, parent, record, f"[{i}/{len(stages)}]")
-                    record = record.with_stage(p.name, entry)
-                    ws.write_pipeline_record(spec.name, spec.seed, record)
+                self._run_stages(spec, stages, datasets, parent, box, label)
                 status = RunStatus.FINISHED
             except (Stopped, StageStopped):
                 status = RunStatus.KILLED
                 raise Stopped(f"{label}: stopped; continue with: {self.continue_hint()}") from None
             finally:
+                done = box[0].stages  # in the plan's order, whichever thread finished first
+                record = replace(box[0], stages={p.name: done[p.name] for p in stages if p.name in done})
                 final = _final_metrics(spec, record)
                 record = replace(record, status=status, metrics=final)
                 if status == RunStatus.FINISHED:
@@ -249,8 +283,51 @@ class Runner:
                 ws.write_pipeline_record(spec.name, spec.seed, record)
             return record
 
+    def _run_stages(self, spec, stages: list[StagePlan], datasets, parent: str, box: list, label: str) -> None:
+        """Run the planned stages, recording each as it ends in box[0] and the pipeline record. Locally one after
+        another; under Ray each in a thread that starts once its upstream stage has ended."""
+        guard = threading.Lock()
+        prefix = f"{spec.name}/{spec.seed} " if self._ray is not None else ""
+
+        def one(i: int, p: StagePlan, upstream: Future | None) -> None:
+            if upstream is not None:
+                upstream.result()  # its failure is this stage's: it is raised (once) for the upstream
+            if self.stop.is_set():  # a signal during a stage that does not check it, or a hand-over
+                raise Stopped(label)
+            entry = self._run_stage(spec, p, datasets, parent, box[0], f"{prefix}[{i}/{len(stages)}]")
+            with guard:
+                box[0] = box[0].with_stage(p.name, entry)
+                self.workspace.write_pipeline_record(spec.name, spec.seed, box[0])
+
+        if self._ray is None:
+            for i, p in enumerate(stages, 1):
+                one(i, p, None)
+            return
+        futures: dict[str, Future] = {}
+        with ThreadPoolExecutor(max_workers=len(stages), thread_name_prefix=f"{spec.name}-stage") as pool:
+            for i, p in enumerate(stages, 1):
+                futures[p.name] = pool.submit(one, i, p, futures.get(p.upstream))
+            _wait_all(list(futures.values()))
+        _raise_first(list(futures.values()), label)
+
+    @contextmanager
+    def _claim(self, key: str):
+        """Under Ray, threads of this process needing the same stage take turns (the file lock would refuse or
+        poll); the first runs it, the next finds it done and reuses it."""
+        if self._ray is None:
+            yield
+            return
+        with self._claims_guard:
+            claim = self._claims.setdefault(key, threading.Lock())
+        with claim:
+            yield
+
     # ------------------------------------------------------------------------------------------------ one stage
     def _run_stage(self, spec, p: StagePlan, datasets, parent: str, record: PipelineRecord, counter: str) -> StageEntry:
+        with self._claim(p.key):
+            return self._run_stage_claimed(spec, p, datasets, parent, record, counter)
+
+    def _run_stage_claimed(self, spec, p, datasets, parent: str, record: PipelineRecord, counter: str) -> StageEntry:
         ws = self.workspace
         st = spec.stages[p.name]
         sd = ws.stage(p.key)
@@ -329,9 +406,12 @@ class Runner:
         ctx.run_id = run_id
         kind = get_kind(st.kind)
         started = time.perf_counter()
-        sampler = self.tracker.system_metrics(run_id) if st.config.runtime.system_metrics else None
+        here = self._ray is None  # a Ray task samples the machine it runs on
+        sampler = self.tracker.system_metrics(run_id) if st.config.runtime.system_metrics and here else None
         try:
-            if self.nproc > 1 and kind.trains:
+            if self._ray is not None:
+                result = self._on_ray(spec, st, p, run_id, record.keys)
+            elif self.nproc > 1 and kind.trains:
                 result = self._distributed(spec, p, run_id, record.keys)
             else:
                 result = kind.run(ctx)
@@ -389,6 +469,20 @@ class Runner:
             children = self.tracker.find_runs(spec.experiment, tags={PARENT_TAG: run_id}, status="RUNNING")
             self.tracker.close_orphans([run_id, *(r.run_id for r in children)], "KILLED")
         return orphans[0] if orphans else None
+
+    def _ray_resources(self, st: StageSpec) -> tuple[int, int, int]:
+        """(ranks, CPUs per rank, GPUs per rank) of a stage under Ray."""
+        runtime = st.config.runtime
+        ranks = self.nproc if st.kind in TRAINS else 1
+        return ranks, runtime.threads or 1, 1 if self._ray.uses_gpu(runtime.device) else 0
+
+    def _on_ray(self, spec: PipelineSpec, st: StageSpec, p: StagePlan, run_id: str, keys: dict[str, str | None]):
+        from .worker import write_job
+
+        job = write_job(self.workspace, spec, p.name, keys, run_id, tracking_uri=self.tracker.uri)
+        ranks, cpus, gpus = self._ray_resources(st)
+        self.tracker.flush()  # the worker logs into the stage's run: it must exist in the store
+        return self._ray.run_stage(job, ranks=ranks, cpus=cpus, gpus=gpus, stop=self.stop, label=f"stage {p.name}")
 
     def _distributed(self, spec: PipelineSpec, p: StagePlan, run_id: str, keys: dict[str, str | None]):
         """Run a training stage under torchrun with `nproc` processes (orchestrator.worker)."""
@@ -448,6 +542,40 @@ def _final_metrics(spec: PipelineSpec, record: PipelineRecord) -> dict[str, floa
     out["compute_s"] = sum(float(s.spent_s) for s in stages.values())
     out["saved_by_reuse_s"] = sum(float(s.saved_s) for s in stages.values())
     return out
+
+
+class _Serialized:
+    """The tracker shared by the runner's threads under the Ray executor: one call at a time."""
+
+    def __init__(self, tracker) -> None:
+        self._tracker = tracker
+        self._lock = threading.RLock()
+
+    def __getattr__(self, name: str):
+        attr = getattr(self._tracker, name)
+        if not callable(attr):
+            return attr
+
+        def call(*args, **kwargs):
+            with self._lock:
+                return attr(*args, **kwargs)
+
+        return call
+
+
+def _wait_all(futures: list[Future]) -> None:
+    """Wait in short steps: the main thread must stay free to take SIGINT/SIGTERM."""
+    while not all(f.done() for f in futures):
+        time.sleep(0.2)
+
+
+def _raise_first(futures: list[Future], stopped: str) -> None:
+    """Re-raise the first failure in submission order; a stop anywhere is one Stopped."""
+    errors = [f.exception() for f in futures if f.exception() is not None]
+    if any(isinstance(e, Stopped | StageStopped) for e in errors):
+        raise Stopped(stopped)
+    if errors:
+        raise errors[0]
 
 
 class _signals:

@@ -1,6 +1,8 @@
-"""One process of a DDP training stage, started by the runner through torchrun:
+"""A stage run away from the runner's process: one process of a DDP training stage, started through torchrun
 
     python -m torch.distributed.run --standalone --nproc_per_node N -m orchestrator.worker STAGE_DIR/job.json
+
+or a Ray task (orchestrator.ray_executor), which calls `run_job` itself.
 
 The runner writes the job (`write_job`: job.json, and the resolved pipeline as job.resolved.yaml beside it);
 every rank builds the same context from it with `build_context`, as the runner does in one process (the
@@ -28,19 +30,27 @@ from .spec import PipelineSpec, load_pipeline
 from .store import StageDir, Workspace
 
 JOB, RESOLVED, RESULT = "job.json", "job.resolved.yaml", "result.json"  # in the stage's folder
+STOP = "stop"  # a file in the stage's folder: the runner asks a Ray task to checkpoint and stop
 
 
 def write_job(
-    workspace: Workspace, spec: PipelineSpec, stage: str, keys: Mapping[str, str | None], run_id: str
+    workspace: Workspace,
+    spec: PipelineSpec,
+    stage: str,
+    keys: Mapping[str, str | None],
+    run_id: str,
+    tracking_uri: str | None = None,
 ) -> Path:
-    """The job file of `stage` for the workers (and the resolved pipeline they load), in the stage's folder."""
+    """The job file of `stage` for the workers (and the resolved pipeline they load), in the stage's folder.
+    tracking_uri: the MLflow store rank 0 logs to (None: the worker resolves it as the runner does, from
+    MLFLOW_TRACKING_URI or the workspace), given where the worker may run on another machine."""
     sd = workspace.stage(keys[stage])
     (sd.root / RESOLVED).write_text(yaml.safe_dump(spec.resolved, sort_keys=False))
     job = sd.root / JOB
     job.write_text(json.dumps({
         "workspace": str(workspace.root), "pipeline": str(spec.path), "stage": stage, "key": keys[stage],
         "keys": dict(keys), "run_id": run_id, "seed": spec.seed,
-        "checkpoint_sha256": spec.stages[stage].checkpoint_sha256,
+        "checkpoint_sha256": spec.stages[stage].checkpoint_sha256, "tracking_uri": tracking_uri,
     }))  # fmt: skip
     return job
 
@@ -69,6 +79,48 @@ def read_result(sd: StageDir) -> StageResult | None:
     return StageResult(Path(res["checkpoint"]) if res["checkpoint"] else None, res["metrics"], res["seconds"])
 
 
+class FileStop(StopFlag):
+    """A StopFlag also set by a file appearing: how a driver on another node asks a Ray task to checkpoint and stop
+    (a signal cannot cross nodes). Costs one stat per training iteration."""
+
+    def __init__(self, path: Path) -> None:
+        super().__init__()
+        self.path = path
+
+    def is_set(self) -> bool:
+        return super().is_set() or self.path.exists()
+
+
+def run_job(job: Mapping, *, rank: int, world: int, stop: StopFlag, sample_system: bool = False) -> int:
+    """Run the job's stage as this rank (the process group, when world > 1, is already initialised): rank 0 logs to
+    MLflow and writes result.json. 0 when done, 130 when stopped (the stage checkpointed); a stage's error raises.
+    sample_system: rank 0 samples this machine's system/* metrics (when the stage asks for them), as the runner
+    does around a stage it runs in its own process."""
+    tracker = sampler = None
+    try:
+        if rank == 0:
+            from .tracking import Tracker
+
+            tracker = Tracker(Path(job["workspace"]), uri=job.get("tracking_uri")).open()
+        ctx = job_context(job, tracker=tracker, stop=stop, rank=rank, world_size=world)
+        if tracker is not None and sample_system and ctx.config.runtime.system_metrics:
+            sampler = tracker.system_metrics(job["run_id"])
+        result = get_kind(ctx.spec.stages[ctx.name].kind).run(ctx)
+        if rank == 0:
+            (ctx.work_dir / RESULT).write_text(json.dumps({
+                "checkpoint": str(result.checkpoint) if result.checkpoint else None,
+                "metrics": result.metrics, "seconds": result.seconds,
+            }))  # fmt: skip
+        return 0
+    except StageStopped:
+        return 130
+    finally:
+        if sampler is not None:
+            sampler.stop()
+        if tracker is not None:
+            tracker.close()
+
+
 def main(job_path: str) -> int:
     import torch
     import torch.distributed as dist
@@ -82,28 +134,10 @@ def main(job_path: str) -> int:
     stop = StopFlag()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda s, f: stop.set(s))
-
-    tracker = None
-    code = 0
     try:
-        if rank == 0:
-            from .tracking import Tracker
-
-            tracker = Tracker(Path(job["workspace"])).open()
-        ctx = job_context(job, tracker=tracker, stop=stop, rank=rank, world_size=world)
-        result = get_kind(ctx.spec.stages[ctx.name].kind).run(ctx)
-        if rank == 0:
-            (ctx.work_dir / RESULT).write_text(json.dumps({
-                "checkpoint": str(result.checkpoint) if result.checkpoint else None,
-                "metrics": result.metrics, "seconds": result.seconds,
-            }))  # fmt: skip
-    except StageStopped:
-        code = 130
+        return run_job(job, rank=rank, world=world, stop=stop)
     finally:
-        if tracker is not None:
-            tracker.close()
         dist.destroy_process_group()
-    return code
 
 
 if __name__ == "__main__":

@@ -1,0 +1,142 @@
+"""`orchestrate run --executor ray` on a local Ray cluster of this machine: the smoke schedules give the local
+executor's keys and weights bit for bit, independent stages overlap, a killed Ray worker is replaced and its stage
+resumes to the uninterrupted weights, and what Ray cannot do is refused with one line."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("ray", reason="Ray is an optional extra (make setup installs it)")
+
+pytestmark = pytest.mark.slow
+
+ROOT = Path(__file__).resolve().parents[1]
+SMOKE = [ROOT / "pipelines" / "smoke" / "sf_k.yaml", ROOT / "pipelines" / "smoke" / "sf_ds_k.yaml"]
+ONE_THREAD = ["--set", "runtime.threads=1"]  # the same threads under both executors: bitwise equal weights
+
+
+def env() -> dict:
+    e = {k: v for k, v in os.environ.items() if not k.startswith(("MLFLOW_", "ORCHESTRATE_", "RAY_"))}
+    e.update(PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    return e
+
+
+def orchestrate(*args, ws: Path, expect: int = 0) -> subprocess.CompletedProcess:
+    cmd = [sys.executable, "-m", "orchestrator", *map(str, args), "--workspace", str(ws)]
+    done = subprocess.run(cmd, capture_output=True, text=True, env=env(), timeout=600)
+    assert done.returncode == expect, f"exit {done.returncode}:\n{done.stdout}\n{done.stderr}"
+    return done
+
+
+def weights(ws: Path) -> dict[str, str]:
+    """Stage key -> sha256 of its final.pt (None for a stage without weights)."""
+    out = {}
+    for record in sorted((ws / "stages").glob("*/record.json")):
+        final = record.parent / "final.pt"
+        out[record.parent.name] = hashlib.sha256(final.read_bytes()).hexdigest() if final.exists() else None
+    return out
+
+
+def pipeline_records(ws: Path) -> dict[str, dict]:
+    return {p.parent.name: json.loads(p.read_text()) for p in (ws / "pipelines").glob("*/seed-0.json")}
+
+
+def stage_runs(ws: Path) -> dict[tuple[str, str], tuple[int, int]]:
+    """(pipeline, stage) -> (start, end) ms of its MLflow run, for the stages each pipeline ran itself."""
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(f"sqlite:///{ws / 'mlflow.db'}")
+    exp = client.get_experiment_by_name("smoke")
+    runs = client.search_runs([exp.experiment_id], "tags.stage != ''")
+    return {
+        (r.data.tags["pipeline"], r.data.tags["stage"]): (r.info.start_time, r.info.end_time)
+        for r in runs
+        if "reused_from" not in r.data.tags
+    }
+
+
+@pytest.fixture(scope="module")
+def local_run(tmp_path_factory):
+    ws = tmp_path_factory.mktemp("local")
+    orchestrate("run", *SMOKE, *ONE_THREAD, ws=ws)
+    return ws
+
+
+def test_smoke_schedules_on_ray_equal_the_local_executor_and_overlap(tmp_path, local_run):
+    ws = tmp_path / "ray"
+    done = orchestrate("run", *SMOKE, *ONE_THREAD, "--executor", "ray", ws=ws)
+    assert weights(ws) == weights(local_run)  # the same keys, the same weights bit for bit
+    ray_records, local_records = pipeline_records(ws), pipeline_records(local_run)
+    assert {p: r["keys"] for p, r in ray_records.items()} == {p: r["keys"] for p, r in local_records.items()}
+    # every stage done once: the shared `sf` ran in one pipeline and was reused by the other
+    ran = [line for line in done.stdout.splitlines() if ": running " in line]
+    assert len(ran) == len(weights(ws)) == 6, done.stdout
+    states = sorted(s["state"] for r in ray_records.values() for s in r["stages"].values())
+    assert states.count("reuse") == 1 and all(r["status"] == "FINISHED" for r in ray_records.values())
+    # two independent stages (both start from sf's weights) ran at the same time on the 2-CPU cluster
+    runs = stage_runs(ws)
+    (a0, a1), (b0, b1) = runs[("smoke_sf_k", "k")], runs[("smoke_sf_ds_k", "ds")]
+    assert a0 < b1 and b0 < a1, runs
+    # a second run has nothing to do
+    again = orchestrate("run", *SMOKE, *ONE_THREAD, "--executor", "ray", ws=ws)
+    assert again.stdout.count("up to date, nothing to run") == 2, again.stdout
+
+
+LONG = """\
+extends: {base}
+name: ray_long
+runtime: {{checkpoint_every: 10, threads: 1}}
+stages:
+  sf: {{kind: train, data: "sf:train", batch_size: 2, crop: [64, 128],
+       rounds: [{{weights: [1, 0, 0, 0, 0, 0, 0], iterations: 150}}]}}
+"""
+
+
+def test_a_killed_ray_worker_is_replaced_and_its_stage_resumes_to_the_same_weights(tmp_path):
+    pipeline = tmp_path / "long.yaml"
+    pipeline.write_text(LONG.format(base=ROOT / "pipelines" / "base" / "smoke.yaml"))
+    reference = tmp_path / "reference"
+    orchestrate("run", pipeline, ws=reference)
+    ws = tmp_path / "ray"
+    cmd = [sys.executable, "-m", "orchestrator", "run", str(pipeline), "--executor", "ray", "--workspace", str(ws)]
+    with open(tmp_path / "out", "w") as out, open(tmp_path / "err", "w") as err:
+        proc = subprocess.Popen(cmd, stdout=out, stderr=err, env=env())
+        try:
+            deadline = time.monotonic() + 300
+            while True:  # the worker has written a checkpoint: kill it mid-stage
+                assert proc.poll() is None, (tmp_path / "err").read_text()
+                assert time.monotonic() < deadline, "no checkpoint in time"
+                workers = list((ws / "stages").glob("*/worker-0.json")) if (ws / "stages").is_dir() else []
+                if workers and list(workers[0].parent.glob("checkpoints/state-*.ckpt")):
+                    break
+                time.sleep(0.05)
+            killed = json.loads(workers[0].read_text())
+            os.kill(killed["pid"], signal.SIGKILL)
+            assert proc.wait(timeout=600) == 0, (tmp_path / "err").read_text()
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+    err = (tmp_path / "err").read_text()
+    assert "Ray worker lost" in err and "attempt 2 of 3" in err, err
+    replaced = json.loads(workers[0].read_text())
+    assert replaced["attempt"] == 2 and replaced["pid"] != killed["pid"]
+    assert weights(ws) == weights(reference)
+
+
+def test_what_ray_cannot_do_is_one_line_and_exit_2(tmp_path):
+    ws = tmp_path / "ws"
+    done = orchestrate("run", SMOKE[0], "--address", "127.0.0.1:1", ws=ws, expect=2)
+    assert done.stderr.strip() == "error: --address names a Ray cluster: use it with --executor ray"
+    done = orchestrate("run", SMOKE[0], "--executor", "ray", "--set", "runtime.threads=64", ws=ws, expect=2)
+    last = done.stderr.strip().splitlines()[-1]
+    assert last.startswith("error: stage sf of smoke_sf_k asks for 64 CPU(s)") and "runtime.threads" in last, last
+    assert not list((ws / "stages").glob("*/record.json")) and not list((ws / "pipelines").glob("*/*.json"))
