@@ -78,6 +78,14 @@ set_option = click.option(
 seed_option = click.option(
     "--seed", "seeds", multiple=True, type=int, help="Run with this seed instead of the file's (repeatable)."
 )
+nnodes_option = click.option(
+    "--nnodes", type=click.IntRange(1, 1024), default=1, show_default=True,
+    help="Machines a DDP stage spans (local executor); the others run `orchestrate join`.",
+)  # fmt: skip
+rdzv_option = click.option(
+    "--rdzv-endpoint", metavar="HOST:PORT", default=None,
+    help="With --nnodes: where the machines' torchrun meet (c10d; a port free on HOST).",
+)  # fmt: skip
 device_option = click.option(
     "--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True,
     help="Where the network runs (auto: CUDA when available, else the CPU).",
@@ -125,8 +133,10 @@ def main(ctx: click.Context, workspace: Path | None) -> None:
               help="local: one stage after another, here. ray: each stage a Ray task, several at once.")  # fmt: skip
 @click.option("--address", metavar="ADDR", default=None,
               help="With --executor ray: the cluster (host:port, 'auto'); default: start Ray here.")  # fmt: skip
+@nnodes_option
+@rdzv_option
 @handles_errors
-def run(pipelines, workspace, overrides, seeds, wait, nproc, skip_data_check, executor, address):
+def run(pipelines, workspace, overrides, seeds, wait, nproc, skip_data_check, executor, address, nnodes, rdzv_endpoint):
     """Run pipelines: done stages are skipped, stages done by another schedule reused, interrupted ones resumed.
 
     Several pipelines given together run in order and share their common prefixes. Ctrl-C or SIGTERM
@@ -140,6 +150,9 @@ def run(pipelines, workspace, overrides, seeds, wait, nproc, skip_data_check, ex
 
     if address is not None and executor != "ray":
         _fail(EXIT_BAD_INPUT, "--address names a Ray cluster: use it with --executor ray")
+    if nnodes > 1 and executor == "ray":
+        _fail(EXIT_BAD_INPUT, "--nnodes is for the local executor: under Ray, --nproc ranks are placed across nodes")
+    rdzv = _rendezvous(nnodes, rdzv_endpoint)
     specs = load_pipelines(pipelines, overrides, seeds)
     root = workspace_path(workspace)
     for spec in specs:  # real data must be readable before anything is created
@@ -154,9 +167,36 @@ def run(pipelines, workspace, overrides, seeds, wait, nproc, skip_data_check, ex
         return Tracker(ws.root).open()  # connects and replays what an earlier run spooled
 
     runner = Runner(ws, make_tracker, ["orchestrate", *sys.argv[1:]], wait=wait, nproc=nproc, executor=executor,
-                    address=address)  # fmt: skip
+                    address=address, rdzv=rdzv)  # fmt: skip
     runner.run(specs)
     click.echo(f"done; compare with: orchestrate compare {' '.join(pipelines)}" + _ws_flag(workspace))
+
+
+def _rendezvous(nnodes: int, endpoint: str | None):
+    from .distributed import Rendezvous
+
+    try:
+        return Rendezvous(nnodes, endpoint)
+    except ValueError as exc:
+        _fail(EXIT_BAD_INPUT, str(exc))
+
+
+@main.command()
+@workspace_option
+@click.option("--nproc", type=click.IntRange(1, 1024), default=1, show_default=True,
+              help="DDP processes on this machine (the runner's --nproc).")  # fmt: skip
+@nnodes_option
+@rdzv_option
+@handles_errors
+def join(workspace, nproc, nnodes, rdzv_endpoint):
+    """Lend this machine to the DDP stages of an `orchestrate run --nnodes M --rdzv-endpoint HOST:PORT` on another
+    machine over the same workspace path; ends when that run ends (Ctrl-C to leave sooner)."""
+    from .distributed import join as join_run
+    from .store import Workspace, workspace_path
+
+    if nnodes < 2:
+        _fail(EXIT_BAD_INPUT, "orchestrate join takes part in a run across machines: give --nnodes (2 or more)")
+    sys.exit(join_run(Workspace(workspace_path(workspace)), nproc, _rendezvous(nnodes, rdzv_endpoint), click.echo))
 
 
 def _ws_flag(workspace) -> str:

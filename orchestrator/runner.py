@@ -16,10 +16,8 @@ code. Threads needing the same stage key take turns (`_claim`): the first runs i
 from __future__ import annotations
 
 import json
-import os
 import shlex
 import signal
-import subprocess
 import sys
 import threading
 import time
@@ -34,6 +32,7 @@ from stages.traits import TRAINS
 from . import __version__
 from .context import StopFlag, build_context, warn
 from .data import Datasets, require_ground_truth
+from .distributed import Announcer, Rendezvous
 from .graph import stage_keys, topological_order
 from .records import PipelineRecord, RunStatus, StageEntry, StageRecord, StageState
 from .spec import PipelineSpec, SpecError, StageSpec
@@ -148,9 +147,11 @@ class Runner:
     out: Callable[[str], None] = print
     executor: str = "local"  # or "ray"
     address: str | None = None  # the Ray cluster (None: start one on this machine)
+    rdzv: Rendezvous = field(default_factory=Rendezvous)  # several machines for the local executor's DDP stages
 
     _tracker: object | None = None
     _ray: object | None = None  # the RayExecutor while `run` uses one
+    _announcer: Announcer | None = None  # tells joined machines about DDP stages (rdzv.multinode)
     _claims: dict = field(default_factory=dict)
     _claims_guard: threading.Lock = field(default_factory=threading.Lock)
 
@@ -167,6 +168,9 @@ class Runner:
         summaries = []
         try:
             with _signals(self.stop):
+                if self.rdzv.multinode:
+                    self._announcer = Announcer(self.workspace, self.rdzv)
+                    self._announcer.start()
                 if self.executor == "ray":
                     summaries = self._run_on_ray(specs)
                 for spec in specs if self.executor == "local" else ():
@@ -174,6 +178,8 @@ class Runner:
                         raise Stopped(f"stopped before {spec.name}; continue with: {self.continue_hint()}")
                     summaries.append(self.run_pipeline(spec))
         finally:
+            if self._announcer is not None:
+                self._announcer.finish()
             if self._tracker is not None:
                 self._tracker.close()
             if self._ray is not None:
@@ -411,7 +417,7 @@ class Runner:
         try:
             if self._ray is not None:
                 result = self._on_ray(spec, st, p, run_id, record.keys)
-            elif self.nproc > 1 and kind.trains:
+            elif (self.nproc > 1 or self.rdzv.multinode) and kind.trains:
                 result = self._distributed(spec, p, run_id, record.keys)
             else:
                 result = kind.run(ctx)
@@ -485,24 +491,13 @@ class Runner:
         return self._ray.run_stage(job, ranks=ranks, cpus=cpus, gpus=gpus, stop=self.stop, label=f"stage {p.name}")
 
     def _distributed(self, spec: PipelineSpec, p: StagePlan, run_id: str, keys: dict[str, str | None]):
-        """Run a training stage under torchrun with `nproc` processes (orchestrator.worker)."""
-        from .worker import read_result, write_job
+        """Run a training stage under torchrun: `nproc` processes here, on `rdzv.nnodes` machines."""
+        from .distributed import run_stage
+        from .worker import write_job
 
-        job = write_job(self.workspace, spec, p.name, keys, run_id)
-        cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={self.nproc}",
-               "-m", "orchestrator.worker", str(job)]  # fmt: skip
+        job = write_job(self.workspace, spec, p.name, keys, run_id, tracking_uri=self.tracker.uri)
         self.tracker.flush()
-        proc = subprocess.Popen(cmd, env={**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")})
-        while proc.poll() is None:
-            if self.stop.is_set():
-                proc.send_signal(signal.SIGTERM)
-                proc.wait()
-                raise StageStopped(f"stage {p.name} stopped")
-            time.sleep(0.2)
-        result = read_result(self.workspace.stage(p.key)) if proc.returncode == 0 else None
-        if result is None:
-            raise RuntimeError(f"torchrun exited with status {proc.returncode}")
-        return result
+        return run_stage(job, p.key, self.nproc, self.rdzv, self._announcer, self.stop, f"stage {p.name}")
 
 
 _CONTEXT = {"data": "training", "val": "validation"}  # MLflow's mlflow.data.context values
