@@ -32,10 +32,11 @@ def _fail(code: int, message: str) -> None:
 
 def _bad_input_types() -> tuple[type, ...]:
     """Exception types that mean bad input (esnet.errors imports nothing heavy: no torch here)."""
+    from .distributed import RendezvousError
     from .ray_executor import ExecutorError
     from .spec import SpecError
 
-    return (SpecError, DataError, CheckpointLoadError, ExecutorError)
+    return (SpecError, DataError, CheckpointLoadError, ExecutorError, RendezvousError)
 
 
 def handles_errors(fn):
@@ -145,6 +146,7 @@ def run(pipelines, workspace, overrides, seeds, wait, nproc, skip_data_check, ex
     stops here (exit 2) unless the stages reading it skip bad samples.
     """
     from .data import Datasets, check_real_data, record_checks
+    from .distributed import Rendezvous
     from .runner import Runner, plan
     from .store import Workspace, workspace_path
 
@@ -152,12 +154,17 @@ def run(pipelines, workspace, overrides, seeds, wait, nproc, skip_data_check, ex
         _fail(EXIT_BAD_INPUT, "--address names a Ray cluster: use it with --executor ray")
     if nnodes > 1 and executor == "ray":
         _fail(EXIT_BAD_INPUT, "--nnodes is for the local executor: under Ray, --nproc ranks are placed across nodes")
-    rdzv = _rendezvous(nnodes, rdzv_endpoint)
+    rdzv = Rendezvous(nnodes, rdzv_endpoint)
+    on_ray = None
     specs = load_pipelines(pipelines, overrides, seeds)
     root = workspace_path(workspace)
     for spec in specs:  # real data must be readable before anything is created
         plan(spec, None, Datasets(None), strict_data=True)
-    checked = [] if skip_data_check else check_real_data(specs, Workspace(root), out=click.echo)
+    if executor == "ray":
+        from .ray_executor import RayExecutor
+
+        on_ray = RayExecutor(address)  # connected to by the data check if it reads anything, else by the runner
+    checked = [] if skip_data_check else check_real_data(specs, Workspace(root), click.echo, on_ray)
     ws = Workspace(root).create()
     record_checks(checked)
 
@@ -172,15 +179,6 @@ def run(pipelines, workspace, overrides, seeds, wait, nproc, skip_data_check, ex
     click.echo(f"done; compare with: orchestrate compare {' '.join(pipelines)}" + _ws_flag(workspace))
 
 
-def _rendezvous(nnodes: int, endpoint: str | None):
-    from .distributed import Rendezvous
-
-    try:
-        return Rendezvous(nnodes, endpoint)
-    except ValueError as exc:
-        _fail(EXIT_BAD_INPUT, str(exc))
-
-
 @main.command()
 @workspace_option
 @click.option("--nproc", type=click.IntRange(1, 1024), default=1, show_default=True,
@@ -191,12 +189,13 @@ def _rendezvous(nnodes: int, endpoint: str | None):
 def join(workspace, nproc, nnodes, rdzv_endpoint):
     """Lend this machine to the DDP stages of an `orchestrate run --nnodes M --rdzv-endpoint HOST:PORT` on another
     machine over the same workspace path; ends when that run ends (Ctrl-C to leave sooner)."""
+    from .distributed import Rendezvous
     from .distributed import join as join_run
     from .store import Workspace, workspace_path
 
     if nnodes < 2:
         _fail(EXIT_BAD_INPUT, "orchestrate join takes part in a run across machines: give --nnodes (2 or more)")
-    sys.exit(join_run(Workspace(workspace_path(workspace)), nproc, _rendezvous(nnodes, rdzv_endpoint), click.echo))
+    sys.exit(join_run(Workspace(workspace_path(workspace)), nproc, Rendezvous(nnodes, rdzv_endpoint), click.echo))
 
 
 def _ws_flag(workspace) -> str:

@@ -83,14 +83,15 @@ def require_ground_truth(spec, datasets: Datasets) -> None:
                 )
 
 
-def check_real_data(specs, workspace: Workspace, out=None) -> list[tuple[Path, dict]]:
+def check_real_data(specs, workspace: Workspace, out=None, ray=None) -> list[tuple[Path, dict]]:
     """Before a run creates anything: load every sample of every real dataset split the pipelines read.
 
     A bad sample raises DataError (one line: the first bad file and its problem) unless every stage that reads
     that split skips bad samples (`on_bad_sample: skip`), which only warns. Validation and evaluation never skip.
     A split whose fingerprint (Datasets.identity) was checked before in this workspace is not loaded again; any
     other is checked by orchestrator.datacheck.check: in worker processes, and reading only the samples whose files
-    changed since a check from any workspace (the user-level manifest).
+    changed since a check from any workspace (the user-level manifest); ray (a RayExecutor, `--executor ray`): as
+    Ray tasks on its cluster, connected to when there is something to read.
     Returns the (cache path, result) pairs to record once the workspace exists (`record_checks`).
     """
     from .console import warn
@@ -122,7 +123,9 @@ def check_real_data(specs, workspace: Workspace, out=None) -> list[tuple[Path, d
 
             # A large one takes a while: `out` hears what is read (and why nothing else happens) and the summary.
             source = Source.of(ds.kind, ds.root, where[2], ds.build_kwargs())
-            result = {"pairs": len(dataset), "bad": check(source, dataset=dataset, out=out).bad}
+            if ray is not None:
+                ray.start()
+            result = {"pairs": len(dataset), "bad": check(source, dataset=dataset, out=out, ray=ray is not None).bad}
             todo.append((cache, result))
         bad = result["bad"]
         if not bad:

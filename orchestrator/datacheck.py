@@ -130,6 +130,20 @@ def _read_in_processes(source, ids, workers, done: Callable[[int], None]) -> dic
     return out
 
 
+def _read_on_ray(source, ids, workers, done: Callable[[int], None]) -> dict[str, str | dict | None]:
+    """The chunks as Ray tasks (one CPU each) on the cluster the process is connected to."""
+    import ray
+
+    task = ray.remote(read_chunk).options(num_cpus=1, max_retries=3)  # reading is idempotent: Ray may retry it
+    pending, out = [task.remote(source, c) for c in _chunks(ids, workers)], {}
+    while pending:
+        ready, pending = ray.wait(pending, num_returns=1)
+        part = ray.get(ready[0])
+        out.update(part)
+        done(len(part))
+    return out
+
+
 def _read_in_threads(dataset, indices: list[int], threads: int, done: Callable[[int], None]) -> dict[str, Any]:
     from concurrent.futures import ThreadPoolExecutor
 
@@ -221,6 +235,7 @@ def check(
     progress: bool = True,
     out: Callable[[str], None] | None = None,
     announce_over: int = PROCESS_THRESHOLD,
+    ray: bool = False,
 ) -> CheckReport:
     """Check every sample of `source` (built here unless `dataset` is that dataset already; DataError if the root
     is missing, empty or inconsistent, e.g. a deleted right image or disparity file).
@@ -228,7 +243,7 @@ def check(
     workers: processes reading samples (default: the available cores; 1 = one thread in this process; with the
     default, fewer than PROCESS_THRESHOLD pairs to read are read by threads here). cache: use and update the
     manifest. out: where to say, when at least `announce_over` pairs are to be read, what is read and then the
-    summary line."""
+    summary line. ray: read as Ray tasks on the cluster this process is connected to (workers: default its CPUs)."""
     t0 = time.perf_counter()
     dataset = source.build() if dataset is None else dataset
     path = manifest_path(dataset)
@@ -242,7 +257,13 @@ def check(
     todo = [n for n, p in enumerate(dataset.pairs) if p.id not in verdicts]
     gone = len(set(known) - set(signatures))
     cores = available_cores()
-    if workers == 1 or not todo:
+    if ray and todo:
+        import ray as ray_
+
+        wanted = workers or int(ray_.cluster_resources().get("CPU", 1))
+        procs = min(wanted, -(-len(todo) // _chunk_size(len(todo), wanted)))
+        how, threads = f"{procs} Ray task{'s' * (procs > 1)} at a time", 0
+    elif workers == 1 or not todo:
         how, procs, threads = "1 thread", 0, 1
     elif workers is None and len(todo) < PROCESS_THRESHOLD:
         threads = min(8, cores, len(todo))
@@ -263,8 +284,11 @@ def check(
 
         with Progress(len(dataset), f"reading {dataset.name}", initial=len(verdicts), unit="pair",
                       enabled=progress) as bar:  # fmt: skip
-            if procs:
-                read = _read_in_processes(source, [dataset.pairs[n].id for n in todo], procs, bar.update)
+            ids = [dataset.pairs[n].id for n in todo]
+            if ray:
+                read = _read_on_ray(source, ids, procs, bar.update)
+            elif procs:
+                read = _read_in_processes(source, ids, procs, bar.update)
             else:
                 read = _read_in_threads(dataset, todo, threads, bar.update)
         for n in todo:

@@ -32,6 +32,10 @@ from .worker import read_result
 _POLL_S = 0.2
 
 
+class RendezvousError(ValueError):
+    """Rendezvous options that cannot work: bad input, exit 2."""
+
+
 @dataclass(frozen=True)
 class Rendezvous:
     """How the ranks of a stage find each other: one machine (nnodes 1), or `nnodes` meeting at `endpoint`."""
@@ -41,7 +45,7 @@ class Rendezvous:
 
     def __post_init__(self) -> None:
         if self.nnodes > 1 and not (self.endpoint and re.fullmatch(r"[A-Za-z0-9.\-\[\]:]+:\d{1,5}", self.endpoint)):
-            raise ValueError(f"--nnodes {self.nnodes} needs --rdzv-endpoint HOST:PORT (got {self.endpoint!r})")
+            raise RendezvousError(f"--nnodes {self.nnodes} needs --rdzv-endpoint HOST:PORT (got {self.endpoint!r})")
 
     @property
     def multinode(self) -> bool:

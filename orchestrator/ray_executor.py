@@ -93,6 +93,9 @@ class RayExecutor:
             raise ExecutorError(
                 "--executor ray needs Ray: `pip install 'esnet-orchestrator[ray]'` (make setup installs it)"
             ) from None
+        if ray.is_initialized():  # by the data check of this run
+            self._ray = ray
+            return self
         try:  # ERROR: Ray's start-up notices are noise on the runner's console
             ray.init(address=self.address, include_dashboard=False, logging_level="ERROR")
         except (ConnectionError, RuntimeError, ValueError) as exc:

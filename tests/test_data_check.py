@@ -87,6 +87,20 @@ def test_one_thread_and_two_processes_give_the_same_verdicts(root):
     assert (one.pairs, one.read, one.unchanged) == (two.pairs, two.read, two.unchanged) == (PAIRS, PAIRS, 0)
 
 
+def test_ray_tasks_give_the_same_verdicts(root):
+    """Under `--executor ray` the pairs are read as Ray tasks on the cluster (here a local one of 2 CPUs)."""
+    ray = pytest.importorskip("ray", reason="Ray is an optional extra (make setup installs it)")
+    truncate(SceneFlow(root, "train").pairs[2].right)
+    one = check(source(root), workers=1, cache=False, progress=False)
+    ray.init(num_cpus=2, include_dashboard=False, logging_level="ERROR")
+    try:
+        on_ray = check(source(root), cache=False, progress=False, ray=True)
+    finally:
+        ray.shutdown()
+    assert on_ray.how == "2 Ray tasks at a time"
+    assert on_ray.bad == one.bad and len(one.bad) == 1 and on_ray.stats == one.stats
+
+
 def test_processes_fill_the_manifest_that_threads_then_trust(root, reads, monkeypatch, capsys):
     monkeypatch.setenv("ESNET_PROGRESS_EVERY", "0")  # a progress line per update, as in a log file
     said = []

@@ -12,12 +12,12 @@ from pathlib import Path
 from typing import Any
 
 from pydantic import ValidationError
-from stages.traits import NEEDS_GROUND_TRUTH, TRAINS
 
 from esnet.data.kinds import NO_GROUND_TRUTH, SYNTHETIC_KINDS
 from stages.config import DataRef, check_name
 from stages.kinds_config import KIND_CONFIGS
 from stages.schedule import ADAPTATION_FIELDS
+from stages.traits import NEEDS_GROUND_TRUTH, TRAINS
 
 from ..store import sha256_file
 from .paths import _pydantic_error
