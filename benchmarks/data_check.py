@@ -4,6 +4,7 @@ few pairs changed.
 
     python benchmarks/data_check.py                        # 400 pairs of 960x540 in a temp folder
     python benchmarks/data_check.py --pairs 1000 --workers 1 2 4 --root /data/sf-world --json out.json
+    python benchmarks/data_check.py --pairs 2000 --ray             # and a cold check as Ray tasks
 
 The world is written by `orchestrate data synth sceneflow ROOT --pairs N --size 960x540` (reused when ROOT holds one
 of N pairs); every check is the command itself (`orchestrate data check sceneflow ROOT --workers W`, Python start
@@ -50,9 +51,9 @@ def world(root: Path, pairs: int, size: str, cache: Path) -> float:
     return wall
 
 
-def one_check(root: Path, cache: Path, workers: int | None) -> dict:
-    wall, out = orchestrate("data", "check", "sceneflow", root, *(["--workers", workers] if workers else []),
-                            cache=cache)  # fmt: skip
+def one_check(root: Path, cache: Path, workers: int | None, ray: bool = False) -> dict:
+    extra = [*(["--workers", workers] if workers else []), *(["--executor", "ray"] if ray else [])]
+    wall, out = orchestrate("data", "check", "sceneflow", root, *extra, cache=cache)
     m = SUMMARY.search(out)
     if m is None:
         raise SystemExit(f"no summary line in:\n{out}")
@@ -70,6 +71,7 @@ def main() -> None:
     ap.add_argument("--touch", type=int, default=20, help="pairs whose left image is touched before the last check")
     ap.add_argument("--root", type=Path, default=None, help="where the world is written (default: a temp folder)")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--ray", action="store_true", help="also a cold check as Ray tasks (a local Ray of this machine)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="esnet-data-check-") as tmp:
         tmp = Path(tmp)
@@ -79,6 +81,9 @@ def main() -> None:
         rows = []
         for w in [*args.workers, None]:  # cold: an empty cache each
             rows.append({"run": "cold", **one_check(root, tmp / f"cache-{w or 'default'}", w)})
+            print(rows[-1], flush=True)
+        if args.ray:  # Ray's start (a few seconds) is in the command's time, and in the check's first tasks
+            rows.append({"run": "cold, Ray tasks", **one_check(root, tmp / "cache-ray", None, ray=True)})
             print(rows[-1], flush=True)
         warm_cache = tmp / f"cache-{args.workers[-1]}"
         rows.append({"run": "warm", **one_check(root, warm_cache, args.workers[-1])})

@@ -147,6 +147,7 @@ def run(pipelines, workspace, overrides, seeds, wait, nproc, skip_data_check, ex
     """
     from .data import Datasets, check_real_data, record_checks
     from .distributed import Rendezvous
+    from .ray_executor import RayExecutor
     from .runner import Runner, plan
     from .store import Workspace, workspace_path
 
@@ -155,15 +156,12 @@ def run(pipelines, workspace, overrides, seeds, wait, nproc, skip_data_check, ex
     if nnodes > 1 and executor == "ray":
         _fail(EXIT_BAD_INPUT, "--nnodes is for the local executor: under Ray, --nproc ranks are placed across nodes")
     rdzv = Rendezvous(nnodes, rdzv_endpoint)
-    on_ray = None
+    # connected to by the data check if it reads anything, else by the runner
+    on_ray = RayExecutor(address) if executor == "ray" else None
     specs = load_pipelines(pipelines, overrides, seeds)
     root = workspace_path(workspace)
     for spec in specs:  # real data must be readable before anything is created
         plan(spec, None, Datasets(None), strict_data=True)
-    if executor == "ray":
-        from .ray_executor import RayExecutor
-
-        on_ray = RayExecutor(address)  # connected to by the data check if it reads anything, else by the runner
     checked = [] if skip_data_check else check_real_data(specs, Workspace(root), click.echo, on_ray)
     ws = Workspace(root).create()
     record_checks(checked)
@@ -552,16 +550,20 @@ def synth(kind, out, pairs, seed, size):
 @click.option("--split", default=None, help="Split to check (default: the kind's first).")
 @click.option("--workers", type=click.IntRange(1, 1024), default=None,
               help="Processes reading samples (default: the available cores; 1 = in this process).")  # fmt: skip
+@click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
+              help="ray: read as Ray tasks (--workers at a time, default: the cluster's CPUs).")  # fmt: skip
+@click.option("--address", metavar="ADDR", default=None, help="With --executor ray: the cluster (default: start one).")
 @handles_errors
-def check(kind, root, split, workers):
+def check(kind, root, split, workers, executor, address):
     """Load every sample of a dataset: counts, disparity ranges, valid-pixel density; exit 2 listing bad files.
 
     Only samples whose files changed (size, mtime) since an earlier check, or that were bad, are read again: a
     manifest per dataset root lives in $ESNET_CACHE_DIR, else $XDG_CACHE_HOME/esnet, else ~/.cache/esnet.
     """
     from .evaluate import check_dataset
+    from .ray_executor import RayExecutor
 
-    report, bad = check_dataset(kind, root, split, workers)
+    report, bad = check_dataset(kind, root, split, workers, RayExecutor(address) if executor == "ray" else None)
     click.echo(report)
     if bad:
         for line in bad:

@@ -130,13 +130,18 @@ def predict_pair(checkpoint: Path, left: Path, right: Path, out: Path, device: s
     return d
 
 
-def check_dataset(kind: str, root: Path, split: str | None, workers: int | None = None) -> tuple[str, list[str]]:
+def check_dataset(
+    kind: str, root: Path, split: str | None, workers: int | None = None, ray=None
+) -> tuple[str, list[str]]:
     """`orchestrate data check`: the report (pairs, bad count, disparity range, the check's summary line) and the
-    one-line problem of each bad sample. Only samples whose files changed since the last check are read."""
+    one-line problem of each bad sample. Only samples whose files changed since the last check are read; with
+    `ray` (a RayExecutor, connected to here) as Ray tasks."""
     from .datacheck import Source, check
 
     dataset = build_dataset(kind, root, split)
-    report = check(Source.of(kind, root, split), dataset=dataset, workers=workers)
+    if ray is not None:
+        ray.start()
+    report = check(Source.of(kind, root, split), dataset=dataset, workers=workers, ray=ray is not None)
     bad = report.bad
     lines = [f"{kind} at {root} (split {split or 'default'}): {len(dataset)} pairs, {len(bad)} bad"]
     good = [g for g in report.stats if g]  # {}: a pair without ground truth, or with no valid pixel
