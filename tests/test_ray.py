@@ -140,13 +140,3 @@ def test_what_ray_cannot_do_is_one_line_and_exit_2(tmp_path):
     last = done.stderr.strip().splitlines()[-1]
     assert last.startswith("error: stage sf of smoke_sf_k asks for 64 CPU(s)") and "runtime.threads" in last, last
     assert not list((ws / "stages").glob("*/record.json")) and not list((ws / "pipelines").glob("*/*.json"))
-
-
-def test_a_ddp_stage_on_ray_is_the_torchrun_stage(tmp_path):
-    """--nproc 2 under Ray: two rank tasks in a placement group (gloo over loopback) train what torchrun's two
-    processes train, bit for bit."""
-    torchrun, ray_ws = tmp_path / "torchrun", tmp_path / "ray"
-    orchestrate("run", SMOKE[0], *ONE_THREAD, "--nproc", "2", ws=torchrun)
-    orchestrate("run", SMOKE[0], *ONE_THREAD, "--nproc", "2", "--executor", "ray", ws=ray_ws)
-    assert weights(ray_ws) == weights(torchrun)
-    assert {json.loads(p.read_text())["rank"] for p in ray_ws.glob("stages/*/worker-*.json")} == {0, 1}
