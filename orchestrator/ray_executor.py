@@ -96,11 +96,20 @@ class RayExecutor:
         if ray.is_initialized():  # by the data check of this run
             self._ray = ray
             return self
+        import signal
+
+        # Ray's core installs its own SIGTERM handler (it logs and dies): the runner's, which checkpoints and
+        # stops, must stay the one that runs.
+        handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
         try:  # ERROR: Ray's start-up notices are noise on the runner's console
             ray.init(address=self.address, include_dashboard=False, logging_level="ERROR")
         except (ConnectionError, RuntimeError, ValueError) as exc:
             where = self.address or "a new local cluster"
             raise ExecutorError(f"cannot start Ray at {where}: {str(exc).splitlines()[0]}") from None
+        finally:
+            for sig, handler in handlers.items():
+                if handler is not None:
+                    signal.signal(sig, handler)
         self._ray = ray
         return self
 

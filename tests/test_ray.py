@@ -101,35 +101,69 @@ stages:
 """
 
 
-def test_a_killed_ray_worker_is_replaced_and_its_stage_resumes_to_the_same_weights(tmp_path):
-    pipeline = tmp_path / "long.yaml"
+@pytest.fixture(scope="module")
+def long_stage(tmp_path_factory) -> tuple[Path, dict[str, str]]:
+    """A one-stage pipeline long enough to interrupt, and its weights run uninterrupted by the local executor."""
+    tmp = tmp_path_factory.mktemp("long")
+    pipeline = tmp / "long.yaml"
     pipeline.write_text(LONG.format(base=ROOT / "pipelines" / "base" / "smoke.yaml"))
-    reference = tmp_path / "reference"
-    orchestrate("run", pipeline, ws=reference)
-    ws = tmp_path / "ray"
+    orchestrate("run", pipeline, ws=tmp / "reference")
+    return pipeline, weights(tmp / "reference")
+
+
+def start_on_ray(pipeline: Path, ws: Path, logs: Path) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "orchestrator", "run", str(pipeline), "--executor", "ray", "--workspace", str(ws)]
-    with open(tmp_path / "out", "w") as out, open(tmp_path / "err", "w") as err:
-        proc = subprocess.Popen(cmd, stdout=out, stderr=err, env=env())
-        try:
-            deadline = time.monotonic() + 300
-            while True:  # the worker has written a checkpoint: kill it mid-stage
-                assert proc.poll() is None, (tmp_path / "err").read_text()
-                assert time.monotonic() < deadline, "no checkpoint in time"
-                workers = list((ws / "stages").glob("*/worker-0.json")) if (ws / "stages").is_dir() else []
-                if workers and list(workers[0].parent.glob("checkpoints/state-*.ckpt")):
-                    break
-                time.sleep(0.05)
-            killed = json.loads(workers[0].read_text())
-            os.kill(killed["pid"], signal.SIGKILL)
-            assert proc.wait(timeout=600) == 0, (tmp_path / "err").read_text()
-        finally:
-            if proc.poll() is None:
-                proc.kill()
+    return subprocess.Popen(cmd, stdout=open(logs / "out", "w"), stderr=open(logs / "err", "w"), env=env())
+
+
+def first_checkpoint(proc: subprocess.Popen, ws: Path, logs: Path) -> Path:
+    """The stage folder, once its Ray worker has written a checkpoint: the moment to interrupt it."""
+    deadline = time.monotonic() + 300
+    while True:
+        assert proc.poll() is None, (logs / "err").read_text()
+        assert time.monotonic() < deadline, "no checkpoint in time"
+        workers = list((ws / "stages").glob("*/worker-0.json")) if (ws / "stages").is_dir() else []
+        if workers and list(workers[0].parent.glob("checkpoints/state-*.ckpt")):
+            return workers[0].parent
+        time.sleep(0.05)
+
+
+def test_a_killed_ray_worker_is_replaced_and_its_stage_resumes_to_the_same_weights(tmp_path, long_stage):
+    pipeline, reference = long_stage
+    ws = tmp_path / "ray"
+    proc = start_on_ray(pipeline, ws, tmp_path)
+    try:
+        stage = first_checkpoint(proc, ws, tmp_path)
+        killed = json.loads((stage / "worker-0.json").read_text())
+        os.kill(killed["pid"], signal.SIGKILL)
+        assert proc.wait(timeout=600) == 0, (tmp_path / "err").read_text()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
     err = (tmp_path / "err").read_text()
     assert "Ray worker lost" in err and "attempt 2 of 3" in err, err
-    replaced = json.loads(workers[0].read_text())
+    replaced = json.loads((stage / "worker-0.json").read_text())
     assert replaced["attempt"] == 2 and replaced["pid"] != killed["pid"]
-    assert weights(ws) == weights(reference)
+    assert weights(ws) == reference
+
+
+def test_sigterm_to_the_runner_checkpoints_the_ray_stage_and_the_same_command_continues(tmp_path, long_stage):
+    pipeline, reference = long_stage
+    ws = tmp_path / "ray"
+    proc = start_on_ray(pipeline, ws, tmp_path)
+    try:
+        stage = first_checkpoint(proc, ws, tmp_path)
+        proc.send_signal(signal.SIGTERM)  # Ray's own SIGTERM handler must not take the runner's place
+        assert proc.wait(timeout=300) == 130, (tmp_path / "err").read_text()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert "error: stopped; continue with: orchestrate run" in (tmp_path / "err").read_text()
+    assert not (stage / "record.json").exists() and not (stage / "stop").exists()
+    assert list(stage.glob("checkpoints/state-*.ckpt"))
+    again = orchestrate("run", pipeline, "--executor", "ray", ws=ws)
+    assert "resuming train" in again.stdout
+    assert weights(ws) == reference
 
 
 def test_what_ray_cannot_do_is_one_line_and_exit_2(tmp_path):
