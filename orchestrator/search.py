@@ -350,7 +350,7 @@ def _rung_table(search: SearchSpec, rung: Rung, ws: Workspace) -> str:
     files = ws.root / SEARCH_DIR / search.name / rung.label
     spent = sum(row.spent_s for row in rung.rows)
     return (
-        f"{what}: {search.metric}\n{table(rows, indent='  ')}\n"
+        f"{what}, ranked by {search.metric}:\n{table(rows, indent='  ')}\n"
         f"  compute {spent:.1f} s; compare: orchestrate compare {files}/*.yaml --workspace {ws.root}"
     )
 

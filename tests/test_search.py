@@ -209,7 +209,7 @@ def test_successive_halving_keeps_the_best_ceil_n_over_eta_by_the_metric(searche
     assert report.full_winner.candidate.name == report.winner.candidate.name
     assert report.spent_s > 0 and report.full_s > 0
     assert "winner: " in output and "the same as the search's" in output and "% saved" in output
-    assert "rung 0, budget 0.5: eval/epe" in output and "rung 1, budget 1: eval/epe" in output
+    assert "rung 0, budget 0.5, ranked by eval/epe:" in output and "rung 1, budget 1, ranked by eval/epe:" in output
 
 
 def test_shared_prefixes_run_once_and_survivors_continue_their_first_stage(searched):
@@ -265,11 +265,11 @@ def test_the_shipped_demo_search_has_six_candidates_that_share_prefixes():
     from orchestrator.spec.search import load_search
 
     search = load_search(ROOT / "pipelines" / "search" / "demo.yaml")
-    assert len(search.candidates) == 6 and search.budgets == (0.25, 0.5, 1.0) and search.eta == 2
+    assert len(search.candidates) == 6 and search.budgets == (0.25, 1.0) and search.eta == 3
     keys = [stage_keys(c.spec, plan_identity, "v") for c in search.candidates]
     assert len({k for ks in keys for k in ks.values()}) < sum(len(ks) for ks in keys)  # shared prefixes
     assert {n: st.config.stop_at for n, st in search.derive(search.candidates[0], 0.25, 0).stages.items()
-            if st.trains} == {"sf": 75, "k": 38}  # fmt: skip
+            if st.trains} == {"sf": 50, "k": 25}  # fmt: skip
 
 
 # ------------------------------------------------------------------------------------------------ bad files
