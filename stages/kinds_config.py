@@ -40,7 +40,9 @@ class _Optimisation(_DataFields):
     # The authors' loaders keep an epoch's last partial batch (DataLoader's default).
     drop_last: bool = False
     on_bad_sample: Literal["error", "skip"] = "error"
-    amp: Literal["off", "bf16"] = "off"
+    # bf16 autocast; auto: bf16 where the device runs it natively (stages.runtime.fast_bf16), else fp32. The key
+    # holds the word, not the outcome: a workspace shared by machines of both kinds reuses across them.
+    amp: Literal["off", "bf16", "auto"] = "off"
     # The authors': Adam (0.9, 0.999) with amsgrad, no weight decay, no clipping (KITTI fine-tuning: no amsgrad).
     optimizer: Literal["adam", "adamw"] = "adam"
     amsgrad: bool = True

@@ -35,8 +35,24 @@ def set_up(runtime: Runtime, seed: int) -> torch.device:
     return device
 
 
+def fast_bf16(device: torch.device) -> bool:
+    """Whether bf16 autocast speeds training up on `device`: a CUDA GPU with bf16, or a CPU with native bf16
+    instructions (AMX or AVX512-BF16; oneDNN's check). Elsewhere bf16 is emulated: 6-8x slower than fp32 on an
+    AVX2-only CPU (docs/benchmarks.md)."""
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
+def resolve_amp(device: torch.device, amp: str) -> str:
+    """`auto`: bf16 where it is fast (fast_bf16), else off; `off` and `bf16` as they are."""
+    if amp == "auto":
+        return "bf16" if fast_bf16(device) else "off"
+    return amp
+
+
 def autocast(device: torch.device, amp: str):
-    if amp == "bf16":
+    if resolve_amp(device, amp) == "bf16":
         return torch.autocast(device.type, dtype=torch.bfloat16)
     return contextlib.nullcontext()
 

@@ -35,7 +35,7 @@ PRESET_FIELDS: dict[str, dict] = {
         "optimizer": "adamw",
         "amsgrad": False,
         "weight_decay": 1e-4,
-        "amp": "bf16",
+        "amp": "auto",  # bf16 on AMX (1.54x faster, same curve), fp32 where bf16 is emulated (6-8x slower)
         "jitter": 0.0,
         "batch_size": 4,
         "crop": [128, 256],

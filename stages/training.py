@@ -28,7 +28,7 @@ from .batches import Augmented, Plan, epoch_batches, loader
 from .checkpoint import keep_copy
 from .config import Round
 from .evaluation import validate
-from .runtime import autocast, rng_state, set_rng_state, set_up
+from .runtime import autocast, resolve_amp, rng_state, set_rng_state, set_up
 
 # loss_fn(model output, batch on device, round) -> (scalar loss, {name: detached scalar})
 LossFn = Callable[[object, dict, Round], tuple[torch.Tensor, dict[str, torch.Tensor]]]
@@ -89,6 +89,7 @@ def run_training(
     if cfg.batch_size % ctx.world_size:
         raise ValueError(f"batch_size {cfg.batch_size} must be divisible by the {ctx.world_size} DDP processes")
     device = set_up(rt, ctx.seed)
+    amp = resolve_amp(device, cfg.amp)
     model = build_model(ctx.model.arch, ctx.model.width, ctx.model.max_disp)
     state = ctx.load_checkpoint()
     if state is None and ctx.upstream is not None:
@@ -186,7 +187,7 @@ def run_training(
                         terms = {}
                     else:
                         batch = _to_device(batch, device)
-                        with autocast(device, cfg.amp):
+                        with autocast(device, amp):
                             out = net(batch["left"], batch["right"])
                             loss, terms = loss_fn(out, batch, rnd)
                         optimiser.zero_grad(set_to_none=True)
@@ -229,7 +230,7 @@ def run_training(
             if (r == len(rounds) - 1 or stopping) and cfg.bn_recalibrate:
                 calib = Plan(ctx.seed, len(rounds), len(data), cfg.batch_size, cfg.bn_recalibrate, ctx.rank,
                              ctx.world_size)  # fmt: skip
-                _recalibrate_batchnorm(model, data, calib, rt.num_workers, device, cfg.amp)
+                _recalibrate_batchnorm(model, data, calib, rt.num_workers, device, amp)
             if val is not None and lead:
                 final_metrics = log_validation(pos.step)
                 if select is not None:  # at a stop, best.pt stays the one the kept state knows
@@ -254,6 +255,8 @@ def run_training(
     metrics["steps"] = float(pos.step)
     if skipped:
         metrics["skipped_samples"] = float(skipped)
+    if cfg.amp == "auto":
+        metrics["amp_bf16"] = float(amp == "bf16")  # what `auto` chose on this machine
     return StageResult(checkpoint=path, metrics=metrics, seconds=seconds)
 
 

@@ -27,15 +27,16 @@ from stages.base import STOP_STATE
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "pipelines" / "smoke"
 
-# Stage keys before `stop_at` existed (computed with version "pinned"): they must never move.
+# Stage keys before `stop_at` existed (computed with version "pinned"): `stop_at` must never move them. (The
+# quick preset's keys moved once since, on purpose: its `amp` became `auto`.)
 PINNED = {
-    "pipelines/bench/time_to_accuracy.yaml": {"sf": "fb32c91dda1c8978", "sf_test": "2634d35ab2d512db"},
-    "pipelines/demo/ds_k.yaml": {"ds": "2b468f4ba79050f3", "k": "10c965f82064b5a8", "k_val": "956eec2addb9f388"},
-    "pipelines/demo/ds_sf_k.yaml": {"ds": "2b468f4ba79050f3", "sf": "e62a5e0c2f49fdb4", "k": "7c563601994578ad",
-                                    "k_val": "4ce54c9cd81bb8fb"},
-    "pipelines/demo/sf_ds_k.yaml": {"sf_pre": "9e4c5973fa7d5ace", "sf": "edd272168e16e95a", "ds": "6c04a300804a8ed8",
-                                    "k": "b5ae412bf4226457", "k_val": "490078894112a7c6"},
-    "pipelines/demo/sf_k.yaml": {"sf": "86f3a15a448b2c46", "k": "98ed078e267ea0f1", "k_val": "40878c837834d168"},
+    "pipelines/bench/time_to_accuracy.yaml": {"sf": "b58e96a7c1c0714c", "sf_test": "244d8ff773b39baf"},
+    "pipelines/demo/ds_k.yaml": {"ds": "428fbd74ef58bca9", "k": "d61884b49689f4fd", "k_val": "601501693faed961"},
+    "pipelines/demo/ds_sf_k.yaml": {"ds": "428fbd74ef58bca9", "sf": "32e9e6a13534b604", "k": "34669a2f20c68592",
+                                    "k_val": "c21f94cea7b75014"},
+    "pipelines/demo/sf_ds_k.yaml": {"sf_pre": "9e4c5973fa7d5ace", "sf": "4f0047bc11215519", "ds": "28533321bf617340",
+                                    "k": "188d00901995efed", "k_val": "f955f4183561c037"},
+    "pipelines/demo/sf_k.yaml": {"sf": "e4d45b5abb664b04", "k": "aacac22a07099356", "k_val": "05f7b232b7224de0"},
     "pipelines/demo/sgbm.yaml": {"k_val": "53af1b11c5da6ca9"},
     "pipelines/smoke/sf_ds_k.yaml": {"sf": "e261c3c60d5f158b", "ds": "afd913cd29b08b62", "k": "529cdc1638fbb5f5",
                                      "k_val": "32ecaa04df49e3e2"},

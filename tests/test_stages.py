@@ -75,6 +75,20 @@ def test_train_with_bf16_autocast_runs_for_every_model(tmp_path, sf_root, arch):
     load_model(result.checkpoint)
 
 
+@pytest.mark.parametrize("fast", [False, True], ids=["emulated-bf16", "native-bf16"])
+def test_amp_auto_trains_what_bf16_or_off_trains_by_what_the_machine_runs_fast(tmp_path, sf_root, monkeypatch, fast):
+    """`amp: auto` (the quick preset's): bf16 where the device has native bf16, fp32 where bf16 is emulated (6-8x
+    slower on an AVX2 CPU); the choice is in the stage's metrics."""
+    from stages import runtime
+
+    monkeypatch.setattr(runtime, "fast_bf16", lambda device: fast)
+    auto = get_kind("train").run(context(tmp_path, sf_root, config=TRAIN | {"amp": "auto"}, name="auto"))
+    same = get_kind("train").run(context(tmp_path, sf_root, config=TRAIN | {"amp": "bf16" if fast else "off"}))
+    assert_bitwise_equal(weights(auto.checkpoint), weights(same.checkpoint))
+    assert auto.metrics["amp_bf16"] == float(fast) and "amp_bf16" not in same.metrics
+    assert get_kind("train").Config.model_validate({"data": "sf:train", "preset": "quick"}).amp == "auto"
+
+
 def test_interrupted_stage_resumes_to_bitwise_equal_weights(tmp_path, sf_root):
     uninterrupted = get_kind("train").run(context(tmp_path, sf_root, name="a"))
     calls = {"n": 0}
