@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
+from helpers.searches import SMOKE_SEARCH
 
 pytest.importorskip("ray", reason="Ray is an optional extra (make setup installs it)")
 
@@ -176,18 +177,6 @@ def test_what_ray_cannot_do_is_one_line_and_exit_2(tmp_path):
     assert not list((ws / "stages").glob("*/record.json")) and not list((ws / "pipelines").glob("*/*.json"))
 
 
-SEARCH = """\
-name: t
-metric: eval/epe
-eta: 2
-budgets: [0.5, 1.0]
-candidates:
-  - {smoke}/sf_k.yaml
-  - {smoke}/sf_ds_k.yaml
-  - {{pipeline: {smoke}/sf_k.yaml, name: sf_k_lr, set: ["stages.k.lr=1e-3"]}}
-"""
-
-
 def evals(ws: Path) -> dict[str, dict]:
     """Each pipeline the search ran -> its eval/* metrics."""
     records = pipeline_records(ws)
@@ -196,7 +185,7 @@ def evals(ws: Path) -> dict[str, dict]:
 
 def test_a_search_on_ray_runs_the_rungs_and_picks_what_the_local_search_picks(tmp_path):
     search = tmp_path / "search.yaml"
-    search.write_text(SEARCH.format(smoke=ROOT / "pipelines" / "smoke"))
+    search.write_text(SMOKE_SEARCH.format(smoke=ROOT / "pipelines" / "smoke"))
     local = orchestrate("search", search, ws=tmp_path / "local")
     on_ray = orchestrate("search", search, "--executor", "ray", ws=tmp_path / "ray")
     winner = [line for line in local.stdout.splitlines() if line.startswith("winner: ")]

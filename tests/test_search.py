@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 import torch
 from click.testing import CliRunner
+from helpers.searches import SMOKE_SEARCH
 from helpers.tracking import workspace_with_store
 
 from orchestrator.cli import main
@@ -43,16 +44,7 @@ PINNED = {
     "pipelines/smoke/sf_k.yaml": {"sf": "e261c3c60d5f158b", "k": "e93cc8f1df572202", "k_val": "52501f1bbe536f5c"},
 }  # fmt: skip
 
-SEARCH = """\
-name: t
-metric: eval/epe
-eta: 2
-budgets: [0.5, 1.0]
-candidates:
-  - {smoke}/sf_k.yaml
-  - {smoke}/sf_ds_k.yaml
-  - {{pipeline: {smoke}/sf_k.yaml, name: sf_k_lr, set: ["stages.k.lr=1e-3"]}}
-"""
+SEARCH = SMOKE_SEARCH
 
 
 def env(**extra) -> dict:
