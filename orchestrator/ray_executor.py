@@ -97,7 +97,10 @@ class RayExecutor:
             self._ray = ray
             return self
         import signal
+        import sys
 
+        if not sys.stderr.isatty():  # workers' lines reach the driver's log: no colour codes in a file
+            os.environ.setdefault("RAY_COLOR_PREFIX", "0")
         # Ray's core installs its own SIGTERM handler (it logs and dies): the runner's, which checkpoints and
         # stops, must stay the one that runs.
         handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
