@@ -14,7 +14,6 @@ import time
 from pathlib import Path
 
 import pytest
-from helpers.searches import SMOKE_SEARCH
 
 pytest.importorskip("ray", reason="Ray is an optional extra (make setup installs it)")
 
@@ -175,20 +174,3 @@ def test_what_ray_cannot_do_is_one_line_and_exit_2(tmp_path):
     last = done.stderr.strip().splitlines()[-1]
     assert last.startswith("error: stage sf of smoke_sf_k asks for 64 CPU(s)") and "runtime.threads" in last, last
     assert not list((ws / "stages").glob("*/record.json")) and not list((ws / "pipelines").glob("*/*.json"))
-
-
-def evals(ws: Path) -> dict[str, dict]:
-    """Each pipeline the search ran -> its eval/* metrics."""
-    records = pipeline_records(ws)
-    return {p: {k: v for k, v in r["metrics"].items() if k.startswith("eval/")} for p, r in records.items()}
-
-
-def test_a_search_on_ray_runs_the_rungs_and_picks_what_the_local_search_picks(tmp_path):
-    search = tmp_path / "search.yaml"
-    search.write_text(SMOKE_SEARCH.format(smoke=ROOT / "pipelines" / "smoke"))
-    local = orchestrate("search", search, ws=tmp_path / "local")
-    on_ray = orchestrate("search", search, "--executor", "ray", ws=tmp_path / "ray")
-    winner = [line for line in local.stdout.splitlines() if line.startswith("winner: ")]
-    assert winner and winner == [line for line in on_ray.stdout.splitlines() if line.startswith("winner: ")]
-    assert evals(tmp_path / "ray") == evals(tmp_path / "local") and len(evals(tmp_path / "local")) == 5  # 3 + 2
-    assert weights(tmp_path / "ray") == weights(tmp_path / "local")

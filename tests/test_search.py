@@ -331,3 +331,25 @@ def test_a_killed_search_continues_where_it_stopped(tmp_path, store, searched, s
     assert f"winner: {report.winner.candidate.name} (" in again.stdout
     key = scratch[1].keys["sf"]
     assert same(weights(ws, key), weights(scratch[0], key))
+
+
+@pytest.mark.slow
+def test_a_search_on_ray_runs_the_rungs_and_picks_what_the_local_search_picks(tmp_path, searched):
+    """The same search under `--executor ray` (a local Ray of this machine): the same winner, and every rung's
+    metrics and weights bit for bit (one torch thread per stage on both executors)."""
+    pytest.importorskip("ray", reason="Ray is an optional extra (make setup installs it)")
+    local, _, output = searched
+    ws = tmp_path / "ray"
+    cmd = [sys.executable, "-m", "orchestrator", "search", str(search_file(tmp_path)), "--executor", "ray",
+           "--workspace", str(ws)]  # fmt: skip
+    done = subprocess.run(cmd, env=env(), capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    winner = [line for line in done.stdout.splitlines() if line.startswith("winner: ")]
+    assert winner and winner == [line for line in output.splitlines() if line.startswith("winner: ")]
+    ran = sorted(p.name for p in (ws / "pipelines").iterdir())
+    assert len(ran) == 5  # 3 candidates at budget 0.5, 2 whole
+    for name in ran:  # every rung's scores, exactly (times differ)
+        scores = [{k: v for k, v in records(w, name)["metrics"].items() if k.startswith("eval/")} for w in (ws, local)]
+        assert scores[0] == scores[1] and scores[0], name
+    for final in ws.glob("stages/*/final.pt"):
+        assert same(weights(ws, final.parent.name), weights(local, final.parent.name)), final.parent.name
