@@ -41,17 +41,15 @@ class ExecutorError(Exception):
     """Ray is missing, unreachable, or cannot ever place a stage: bad input, exit 2."""
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("", 0))
-        return s.getsockname()[1]
-
-
 def _rendezvous() -> tuple[str, int]:
-    """Run in rank 0's bundle: the address the other ranks reach it at."""
+    """Run in rank 0's bundle: the address the other ranks reach it at (its node's address on Ray's network, which
+    the ranks on other nodes need; a port free there now)."""
     import ray
 
-    return ray.util.get_node_ip_address(), _free_port()
+    ip = ray.util.get_node_ip_address()
+    with socket.socket() as s:
+        s.bind((ip, 0))
+        return ip, s.getsockname()[1]
 
 
 def _stage_task(job_path: str, rank: int, world: int, master: tuple[str, int] | None, threads: int, attempt: int):

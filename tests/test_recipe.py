@@ -185,7 +185,7 @@ def test_quick_preset_brings_its_field_defaults_and_a_stages_own_values_win():
     (only,) = quick.resolved_rounds()
     assert only.iterations == QUICK_ITERATIONS and only.lr_rule.rule == "cosine" and quick.resolved_lr() == 1e-3
     mine = TrainConfig.model_validate({"data": "sf:train", "preset": "quick", "jitter": 0.3, "iterations_per_round": 9})
-    assert mine.jitter == 0.3 and mine.resolved_rounds()[0].iterations == 9 and mine.amp == "bf16"
+    assert mine.jitter == 0.3 and mine.resolved_rounds()[0].iterations == 9 and mine.amp == "auto"
     # The paper presets bring nothing: their fields keep the authors' defaults.
     paper = TrainConfig.model_validate({"data": "sf:train", "preset": "sceneflow"})
     assert (paper.optimizer, paper.amsgrad, paper.jitter, paper.amp, paper.bn_recalibrate) == (
@@ -195,6 +195,6 @@ def test_quick_preset_brings_its_field_defaults_and_a_stages_own_values_win():
         "off",
         0,
     )
-    assert FinetuneConfig.model_validate({"data": "k:train", "preset": "quick"}).amp == "bf16"
+    assert FinetuneConfig.model_validate({"data": "k:train", "preset": "quick"}).amp == "auto"
     # The resolved values enter the key: a different jitter is a different stage.
     assert quick.key_fields() != mine.key_fields() and quick.key_fields()["jitter"] == 0.0

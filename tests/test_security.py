@@ -152,10 +152,13 @@ def test_ui_binds_to_loopback_by_default(tmp_path, monkeypatch):
 
 
 def test_nothing_in_the_product_binds_every_interface():
-    """The only other listener is torchrun's rendezvous, which `--standalone` puts on localhost."""
+    """The only other listeners are DDP rendezvous: torchrun's, which `--standalone` puts on localhost (across
+    machines, `--rdzv-endpoint` is the address the user names), and under Ray rank 0's store on its node's address
+    on Ray's network."""
     sources = [p for d in ("orchestrator", "stages", "esnet") for p in (ROOT / d).rglob("*.py")]
     assert sources
     for path in sources:
         text = path.read_text()
         assert not re.search(r"""["']0\.0\.0\.0["']|["']::["']""", text), path
-    assert '"--standalone"' in (ROOT / "orchestrator" / "runner.py").read_text()
+    assert '"--standalone"' in (ROOT / "orchestrator" / "distributed.py").read_text()
+    assert "s.bind((ip, 0))" in (ROOT / "orchestrator" / "ray_executor.py").read_text()
