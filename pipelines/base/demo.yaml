@@ -1,4 +1,5 @@
-# The demo's synthetic world and a quarter-width ESNet: all four schedules run in about 10 minutes on 2 CPU cores.
+# The demo's synthetic world and a quarter-width ESNet: all four schedules (and SGBM) run in 12 minutes on 2 cores of
+# an AMX Xeon (bf16), 17 on 2 cores of an AVX2-only EPYC (fp32: `amp: auto`).
 # The worlds are generated into the workspace on first use (runs/data/<identity>).
 experiment: demo-schedules
 seed: 0
