@@ -107,6 +107,11 @@ def _chunk_size(n: int, workers: int) -> int:
     return max(1, min(MAX_CHUNK, n // (workers * 8)))
 
 
+def _busy_workers(todo: int, wanted: int) -> int:
+    """No more workers than chunks to read."""
+    return min(wanted, -(-todo // _chunk_size(todo, wanted)))
+
+
 def _chunks(ids: list[str], workers: int) -> list[list[str]]:
     size = _chunk_size(len(ids), workers)
     return [ids[k : k + size] for k in range(0, len(ids), size)]
@@ -260,8 +265,7 @@ def check(
     if ray and todo:
         import ray as ray_
 
-        wanted = workers or int(ray_.cluster_resources().get("CPU", 1))
-        procs = min(wanted, -(-len(todo) // _chunk_size(len(todo), wanted)))
+        procs = _busy_workers(len(todo), workers or int(ray_.cluster_resources().get("CPU", 1)))
         how, threads = f"{procs} Ray task{'s' * (procs > 1)} at a time", 0
     elif workers == 1 or not todo:
         how, procs, threads = "1 thread", 0, 1
@@ -269,8 +273,7 @@ def check(
         threads = min(8, cores, len(todo))
         how, procs = f"{threads} thread{'s' * (threads > 1)}", 0
     else:
-        wanted = workers or cores
-        procs = min(wanted, -(-len(todo) // _chunk_size(len(todo), wanted)))  # no more processes than tasks
+        procs = _busy_workers(len(todo), workers or cores)
         how, threads = f"{procs} process{'es' * (procs > 1)}", 0
     if not todo:
         how = "nothing read"

@@ -164,11 +164,10 @@ class RayExecutor:
         bundle = {"CPU": cpus, **({"GPU": gpus} if gpus else {})}
         task = ray.remote(_stage_task)
         resources = {"num_cpus": cpus, "num_gpus": gpus, "max_retries": 0}  # a retry is ours: see run_stage
-        threads = cpus
         group = None
         try:
             if ranks == 1:
-                refs = [task.options(**resources).remote(str(job), 0, 1, None, threads, attempt)]
+                refs = [task.options(**resources).remote(str(job), 0, 1, None, cpus, attempt)]
             else:
                 group = placement_group([bundle] * ranks, strategy="PACK")
                 self._wait_ready(group, stop)
@@ -176,7 +175,7 @@ class RayExecutor:
                 probe = ray.remote(_rendezvous).options(num_cpus=0, scheduling_strategy=on[0])
                 master = ray.get(probe.remote())
                 refs = [task.options(**resources, scheduling_strategy=on[i]).remote(str(job), i, ranks, master,
-                                                                                    threads, attempt)
+                                                                                    cpus, attempt)
                         for i in range(ranks)]  # fmt: skip
             return self._wait(refs, stop, job.parent)
         finally:

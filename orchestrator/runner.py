@@ -153,11 +153,11 @@ class Runner:
     _ray: object | None = None  # the RayExecutor while `run` uses one
     _announcer: Announcer | None = None  # tells joined machines about DDP stages (rdzv.multinode)
     _claims: dict = field(default_factory=dict)
-    _claims_guard: threading.Lock = field(default_factory=threading.Lock)
+    _guard: threading.Lock = field(default_factory=threading.Lock)
 
     @property
     def tracker(self):
-        with self._claims_guard:
+        with self._guard:
             if self._tracker is None:
                 tracker = self.make_tracker()
                 self._tracker = _Serialized(tracker) if self.executor == "ray" else tracker
@@ -172,8 +172,8 @@ class Runner:
                     self._announcer = Announcer(self.workspace, self.rdzv)
                     self._announcer.start()
                 if self.executor == "ray":
-                    summaries = self._run_on_ray(specs)
-                for spec in specs if self.executor == "local" else ():
+                    return self._run_on_ray(specs)
+                for spec in specs:
                     if self.stop.is_set():
                         raise Stopped(f"stopped before {spec.name}; continue with: {self.continue_hint()}")
                     summaries.append(self.run_pipeline(spec))
@@ -323,7 +323,7 @@ class Runner:
         if self._ray is None:
             yield
             return
-        with self._claims_guard:
+        with self._guard:
             claim = self._claims.setdefault(key, threading.Lock())
         with claim:
             yield
@@ -482,21 +482,25 @@ class Runner:
         ranks = self.nproc if st.kind in TRAINS else 1
         return ranks, runtime.threads or 1, 1 if self._ray.uses_gpu(runtime.device) else 0
 
-    def _on_ray(self, spec: PipelineSpec, st: StageSpec, p: StagePlan, run_id: str, keys: dict[str, str | None]):
-        from .worker import write_job
-
-        job = write_job(self.workspace, spec, p.name, keys, run_id, tracking_uri=self.tracker.uri)
-        ranks, cpus, gpus = self._ray_resources(st)
-        self.tracker.flush()  # the worker logs into the stage's run: it must exist in the store
-        return self._ray.run_stage(job, ranks=ranks, cpus=cpus, gpus=gpus, stop=self.stop, label=f"stage {p.name}")
-
-    def _distributed(self, spec: PipelineSpec, p: StagePlan, run_id: str, keys: dict[str, str | None]):
-        """Run a training stage under torchrun: `nproc` processes here, on `rdzv.nnodes` machines."""
-        from .distributed import run_stage
+    def _job(self, spec: PipelineSpec, p: StagePlan, run_id: str, keys: dict[str, str | None]):
+        """The stage's job file for a process elsewhere (torchrun ranks, a Ray task), which logs into the stage's
+        run: it must exist in the store first."""
         from .worker import write_job
 
         job = write_job(self.workspace, spec, p.name, keys, run_id, tracking_uri=self.tracker.uri)
         self.tracker.flush()
+        return job
+
+    def _on_ray(self, spec: PipelineSpec, st: StageSpec, p: StagePlan, run_id: str, keys: dict[str, str | None]):
+        ranks, cpus, gpus = self._ray_resources(st)
+        return self._ray.run_stage(self._job(spec, p, run_id, keys), ranks=ranks, cpus=cpus, gpus=gpus,
+                                   stop=self.stop, label=f"stage {p.name}")  # fmt: skip
+
+    def _distributed(self, spec: PipelineSpec, p: StagePlan, run_id: str, keys: dict[str, str | None]):
+        """Run a training stage under torchrun: `nproc` processes here, on `rdzv.nnodes` machines."""
+        from .distributed import run_stage
+
+        job = self._job(spec, p, run_id, keys)
         return run_stage(job, p.key, self.nproc, self.rdzv, self._announcer, self.stop, f"stage {p.name}")
 
 

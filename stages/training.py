@@ -119,11 +119,11 @@ def run_training(
     final_metrics: dict[str, float] = {}
     lead = ctx.rank == 0
     lengths = [_round_length(r, data, cfg.batch_size, cfg.drop_last) for r in rounds]
-    stop_at = getattr(cfg, "stop_at", None)
-    if stop_at is not None and stop_at > sum(lengths):
-        raise ValueError(f"stop_at {stop_at} is beyond the stage's {sum(lengths)} iterations (use 1..{sum(lengths)})")
-    end = stop_at if stop_at is not None else sum(lengths)
-    truncated = end < sum(lengths)
+    total = sum(lengths)
+    if cfg.stop_at is not None and cfg.stop_at > total:
+        raise ValueError(f"stop_at {cfg.stop_at} is beyond the stage's {total} iterations (use 1..{total})")
+    end = cfg.stop_at if cfg.stop_at is not None else total
+    truncated = end < total
 
     def checkpoint() -> Path | None:
         if lead:
