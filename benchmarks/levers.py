@@ -56,6 +56,7 @@ class Recipe:
     clip: float = 0.0
     mask: float = 0.0  # ESNet-M: weight of the visibility-mask BCE (0 = the paper's implicit mask)
     threads: int = 2
+    precise_bn: int = 0  # batches of BatchNorm recalibration before each test pass (the stage's bn_recalibrate)
 
 
 WEIGHTS = {
@@ -127,6 +128,8 @@ def train(r: Recipe, train_set, test_set, iterations: int, eval_every: int, seed
         seconds += time.perf_counter() - t0
         losses.append(float(loss.detach()))
         if (it + 1) % eval_every == 0 or it + 1 == iterations:
+            if r.precise_bn:
+                recalibrate(model, train_set, tf, r, rng)
             m = validate(model, test_set, torch.device("cpu"))
             model.train()
             point = {"iteration": it + 1, "seconds": round(seconds, 1), "train_loss": float(np.mean(losses[-50:]))}
@@ -138,6 +141,59 @@ def train(r: Recipe, train_set, test_set, iterations: int, eval_every: int, seed
             print(json.dumps(point), flush=True)
             curve.append(point)
     return curve, model
+
+
+@torch.no_grad()
+def recalibrate(model, train_set, tf, r: Recipe, rng) -> None:
+    """Precise BatchNorm as the stage does it: running statistics replaced by their average over r.precise_bn
+    training batches (training resumes with batch statistics, so this changes only what the test pass sees)."""
+    norms = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    for m in norms:
+        m.reset_running_stats()
+        m.momentum = None
+    for _ in range(r.precise_bn):
+        idx = rng.integers(0, len(train_set), r.batch)
+        batch = collate([tf(train_set[int(i)], rng) for i in idx])
+        model(batch["left"], batch["right"])
+    for m in norms:
+        m.momentum = 0.1
+
+
+@torch.no_grad()
+def breakdown(model, test_set) -> dict:
+    """Where the final error sits: EPE and D1-style rate (> 3 px) of every scale's prediction brought to full size
+    (does a finer scale add anything?), and of pr0 near disparity edges (7x7 around a jump > 1 px) against interiors
+    and on occluded against visible pixels."""
+    import cv2
+    import torch.nn.functional as F
+
+    from esnet.data import EvalTransform
+
+    model.eval()
+    tf, parts = EvalTransform(), {}
+    for i in range(len(test_set)):
+        s = test_set[i]
+        t = tf(s)
+        out = model(t["left"][None], t["right"][None])
+        gt, valid = s["disparity"], s["valid"]
+        for k, d in enumerate(out.disparities):
+            up = F.interpolate(d.float(), size=gt.shape, mode="bilinear", align_corners=False)[0, 0].numpy()
+            parts.setdefault(f"pr{k}", []).append(np.abs(up - gt)[valid])
+        err = np.abs(out.disparity[0, 0].float().numpy() - gt)
+        jump = (np.abs(np.diff(gt, axis=1, prepend=gt[:, :1])) > 1) | (np.abs(np.diff(gt, axis=0, prepend=gt[:1])) > 1)
+        edge = cv2.dilate(jump.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+        regions = {"edges": edge, "interiors": ~edge}
+        if "occlusion" in s:
+            regions.update(occluded=s["occlusion"] > 0, visible=s["occlusion"] == 0)
+        for name, where in regions.items():
+            parts.setdefault(name, []).append(err[valid & where])
+    model.train()
+    out = {}
+    for name, errs in parts.items():
+        e = np.concatenate(errs)
+        out[name] = {"epe": round(float(e.mean()), 3), "over3": round(float((e > 3).mean() * 100), 1),
+                     "share": round(e.size / sum(x.size for x in parts["pr0"]), 3)}  # fmt: skip
+    return out
 
 
 def picture(model, test_set, path: Path, n: int = 3) -> None:
@@ -183,6 +239,7 @@ def main() -> None:
     p.add_argument("--json", type=Path)
     p.add_argument("--save", type=Path, help="a folder for each variant's final weights (load_model files)")
     p.add_argument("--pictures", type=Path, help="a folder for prediction pictures of each variant")
+    p.add_argument("--breakdown", action="store_true", help="also the final error by scale and by region")
     args = p.parse_args()
     retain_freed_memory()
     root = args.world / f"sf-{args.pairs}-{args.test_pairs}-{args.size[0]}x{args.size[1]}-{args.world_seed}"
@@ -207,7 +264,11 @@ def main() -> None:
             if args.pictures:
                 args.pictures.mkdir(parents=True, exist_ok=True)
                 picture(model, test_set, args.pictures / f"{len(results):02d}-{text.replace(',', '_')}-s{seed}.png")
-            results.append({"variant": text, "seed": seed, "curve": curve})
+            result = {"variant": text, "seed": seed, "curve": curve}
+            if args.breakdown:
+                result["breakdown"] = breakdown(model, test_set)
+                print(json.dumps(result["breakdown"]), flush=True)
+            results.append(result)
     out = {"machine": machine(), "args": {k: str(v) for k, v in vars(args).items()}, "results": results}
     if args.json:
         args.json.write_text(json.dumps(out, indent=2))

@@ -294,7 +294,12 @@ def _recalibrate_batchnorm(model: nn.Module, data, plan: Plan, num_workers: int,
 
 def _optimiser(net: nn.Module, cfg, lr: float) -> torch.optim.Optimizer:
     kind = torch.optim.AdamW if cfg.optimizer == "adamw" else torch.optim.Adam
-    return kind(net.parameters(), lr=lr, betas=(0.9, 0.999), amsgrad=cfg.amsgrad, weight_decay=cfg.weight_decay)
+    # The fused kernel: one pass over each parameter instead of a dozen foreach ops (the optimiser step 19 -> 10
+    # ms, a quarter-width training step 8 % faster on a 2-core CPU; docs/benchmarks.md, "Training step").
+    fused = next(net.parameters()).device.type in ("cpu", "cuda")
+    return kind(
+        net.parameters(), lr=lr, betas=(0.9, 0.999), amsgrad=cfg.amsgrad, weight_decay=cfg.weight_decay, fused=fused
+    )
 
 
 def _round_length(rnd: Round, data, batch_size: int, drop_last: bool) -> int:
