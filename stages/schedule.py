@@ -37,8 +37,10 @@ PRESET_FIELDS: dict[str, dict] = {
         "weight_decay": 1e-4,
         "amp": "auto",  # bf16 on AMX (1.54x faster, same curve), fp32 where bf16 is emulated (6-8x slower)
         "jitter": 0.0,
-        "batch_size": 4,
-        "crop": [128, 256],
+        # Twice the crops at half the height, the same pixels per step: -1 px EPE all along a 2000-iteration run
+        # (docs/benchmarks.md, "The levers"); 256 wide keeps the matches of large disparities inside the crop.
+        "batch_size": 8,
+        "crop": [64, 256],
         "mask_loss": 0.5,
         "bn_recalibrate": 100,
         "view_batchnorm": "joint",  # what the time-to-accuracy runs measured; one pass is faster on a CPU

@@ -29,15 +29,16 @@ ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "pipelines" / "smoke"
 
 # Stage keys before `stop_at` existed (computed with version "pinned"): `stop_at` must never move them. (The
-# quick preset's keys moved once since, on purpose: its `amp` became `auto`.)
+# quick preset's keys moved twice since, on purpose: its `amp` became `auto`, then its batch 8 of 64x256 crops;
+# the time-to-accuracy run is 2000 iterations.)
 PINNED = {
-    "pipelines/bench/time_to_accuracy.yaml": {"sf": "b58e96a7c1c0714c", "sf_test": "244d8ff773b39baf"},
-    "pipelines/demo/ds_k.yaml": {"ds": "428fbd74ef58bca9", "k": "d61884b49689f4fd", "k_val": "601501693faed961"},
-    "pipelines/demo/ds_sf_k.yaml": {"ds": "428fbd74ef58bca9", "sf": "32e9e6a13534b604", "k": "34669a2f20c68592",
-                                    "k_val": "c21f94cea7b75014"},
-    "pipelines/demo/sf_ds_k.yaml": {"sf_pre": "9e4c5973fa7d5ace", "sf": "4f0047bc11215519", "ds": "28533321bf617340",
-                                    "k": "188d00901995efed", "k_val": "f955f4183561c037"},
-    "pipelines/demo/sf_k.yaml": {"sf": "e4d45b5abb664b04", "k": "aacac22a07099356", "k_val": "05f7b232b7224de0"},
+    "pipelines/bench/time_to_accuracy.yaml": {"sf": "24b2e03505565e24", "sf_test": "f950c1ca375bcc42"},
+    "pipelines/demo/ds_k.yaml": {"ds": "f0b4e920fa3ea2b1", "k": "1020ba47595bcee2", "k_val": "a0e35228925328ca"},
+    "pipelines/demo/ds_sf_k.yaml": {"ds": "f0b4e920fa3ea2b1", "sf": "683bc1cac40b8c0b", "k": "2ac71a6c35d14d9a",
+                                    "k_val": "075e595c20c1acde"},
+    "pipelines/demo/sf_ds_k.yaml": {"sf_pre": "9e4c5973fa7d5ace", "sf": "7900a6b8ec314da6", "ds": "ce1e179bd3d10b4d",
+                                    "k": "595227f81f8c25e4", "k_val": "8597ebb11fa6e033"},
+    "pipelines/demo/sf_k.yaml": {"sf": "8cd350ab8fce1f1e", "k": "a94be6a26a7da8a4", "k_val": "9e4346c0d97e9feb"},
     "pipelines/demo/sgbm.yaml": {"k_val": "53af1b11c5da6ca9"},
     "pipelines/smoke/sf_ds_k.yaml": {"sf": "e261c3c60d5f158b", "ds": "afd913cd29b08b62", "k": "529cdc1638fbb5f5",
                                      "k_val": "32ecaa04df49e3e2"},
