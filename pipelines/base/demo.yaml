@@ -1,5 +1,5 @@
-# The demo's synthetic world and a quarter-width ESNet: all four schedules (and SGBM) run in 12 minutes on 2 cores of
-# an AMX Xeon (bf16), 17 on 2 cores of an AVX2-only EPYC (fp32: `amp: auto`).
+# The demo's synthetic world and a quarter-width ESNet: all four schedules (and SGBM) ran in 12 minutes on 2 cores of
+# an AMX Xeon (bf16, session 5), and run in 18 on 2 cores of an AVX2-only EPYC (fp32: `amp: auto`, session 7).
 # The worlds are generated into the workspace on first use (runs/data/<identity>).
 experiment: demo-schedules
 seed: 0
