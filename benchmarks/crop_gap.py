@@ -27,8 +27,7 @@ def main() -> None:
     p.add_argument("--crop", type=int, nargs=2, default=[128, 256], metavar=("H", "W"))
     args = p.parse_args()
     torch.set_num_threads(1)
-    model = load_model(args.checkpoint)
-    model = (model[0] if isinstance(model, tuple) else model).eval()
+    model = load_model(args.checkpoint).eval()
     data, transform = SceneFlow(args.root, split=args.split), EvalTransform()
     ch, cw = args.crop
     errors: dict[str, list[np.ndarray]] = {"whole image": [], "crops": []}

@@ -34,6 +34,7 @@ from esnet.losses import mask_loss, supervised_loss  # noqa: E402
 from esnet.models import build_model, save_model  # noqa: E402
 from stages.batches import collate  # noqa: E402
 from stages.evaluation import predictions, validate  # noqa: E402
+from stages.training import precise_batchnorm  # noqa: E402
 
 PAPER_R1 = (0.32, 0.16, 0.08, 0.04, 0.02, 0.01, 0.005)
 
@@ -143,20 +144,16 @@ def train(r: Recipe, train_set, test_set, iterations: int, eval_every: int, seed
     return curve, model
 
 
-@torch.no_grad()
 def recalibrate(model, train_set, tf, r: Recipe, rng) -> None:
-    """Precise BatchNorm as the stage does it: running statistics replaced by their average over r.precise_bn
-    training batches (training resumes with batch statistics, so this changes only what the test pass sees)."""
-    norms = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
-    for m in norms:
-        m.reset_running_stats()
-        m.momentum = None
-    for _ in range(r.precise_bn):
-        idx = rng.integers(0, len(train_set), r.batch)
-        batch = collate([tf(train_set[int(i)], rng) for i in idx])
-        model(batch["left"], batch["right"])
-    for m in norms:
-        m.momentum = 0.1
+    """Precise BatchNorm as the stage does it, over r.precise_bn training batches (training resumes with batch
+    statistics, so this changes only what the test pass sees)."""
+
+    def views():
+        for _ in range(r.precise_bn):
+            batch = collate([tf(train_set[int(i)], rng) for i in rng.integers(0, len(train_set), r.batch)])
+            yield batch["left"], batch["right"]
+
+    precise_batchnorm(model, views())
 
 
 @torch.no_grad()

@@ -12,7 +12,7 @@ same stage with a later `stop_at`, started from that state, computes bitwise wha
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -269,33 +269,43 @@ def _train_mode(net: nn.Module, batchnorm: str) -> None:
 
 
 @torch.no_grad()
-def _recalibrate_batchnorm(model: nn.Module, data, plan: Plan, num_workers: int, device, amp: str) -> None:
-    """Replace every BatchNorm's running statistics by their plain average over the plan's batches ("precise BN").
-
-    With batch 4 the running averages (momentum 0.1) follow the last ~10 batches, so a network evaluated at the end
-    of training wears the statistics of a handful of crops. Deterministic: the batches are a function of the plan,
-    and a stage resumed before the final save recalibrates again from the same saved weights.
-    """
+def precise_batchnorm(model: nn.Module, views: Iterable[tuple[torch.Tensor, torch.Tensor]]) -> None:
+    """Replace every BatchNorm's running statistics by their plain average over the (left, right) batches of
+    `views` ("precise BN"); the momenta are restored afterwards, and the model is left in train mode."""
     norms = [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
     saved = [m.momentum for m in norms]
     for m in norms:
         m.reset_running_stats()
         m.momentum = None  # cumulative average
     model.train()
-    for batch in loader(data, plan, 0, num_workers):
-        batch.pop("_skipped")
-        if "left" in batch:
-            batch = _to_device(batch, device)
-            with autocast(device, amp):
-                model(batch["left"], batch["right"])
+    for left, right in views:
+        model(left, right)
     for m, momentum in zip(norms, saved, strict=True):
         m.momentum = momentum
+
+
+def _recalibrate_batchnorm(model: nn.Module, data, plan: Plan, num_workers: int, device, amp: str) -> None:
+    """Precise BN over the plan's batches.
+
+    With batch 4 the running averages (momentum 0.1) follow the last ~10 batches, so a network evaluated at the end
+    of training wears the statistics of a handful of crops. Deterministic: the batches are a function of the plan,
+    and a stage resumed before the final save recalibrates again from the same saved weights.
+    """
+
+    def views():
+        for batch in loader(data, plan, 0, num_workers):
+            if "left" in batch:  # a batch whose samples were all skipped has no views
+                batch = _to_device(batch, device)
+                yield batch["left"], batch["right"]
+
+    with autocast(device, amp):  # around the loop: autocast changes the forwards, not the loading
+        precise_batchnorm(model, views())
 
 
 def _optimiser(net: nn.Module, cfg, lr: float) -> torch.optim.Optimizer:
     kind = torch.optim.AdamW if cfg.optimizer == "adamw" else torch.optim.Adam
     # The fused kernel: one pass over each parameter instead of a dozen foreach ops (the optimiser step 19 -> 10
-    # ms, a quarter-width training step 8 % faster on a 2-core CPU; docs/benchmarks.md, "Training step").
+    # ms, a quarter-width training step 8 % faster on a 2-core CPU; docs/benchmarks.md, session 7's levers).
     fused = next(net.parameters()).device.type in ("cpu", "cuda")
     return kind(
         net.parameters(), lr=lr, betas=(0.9, 0.999), amsgrad=cfg.amsgrad, weight_decay=cfg.weight_decay, fused=fused
