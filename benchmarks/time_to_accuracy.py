@@ -3,7 +3,7 @@ for ESNet-M, then the learning curve (test EPE, D1-all and, for ESNet-M, the occ
 true occlusion, by iteration and by wall second) into docs/benchmarks.md, a figure and MLflow.
 
     python benchmarks/time_to_accuracy.py                       # both models, fresh workspaces under /tmp/tta
-    python benchmarks/time_to_accuracy.py --arch esnet --set stages.sf.lr=2e-3
+    python benchmarks/time_to_accuracy.py --arch esnet --set stages.sf.lr=2e-3 --keep --doc -   # a lever's A/B
 
 Wall time is the whole `orchestrate run` (world generation, data check, training with its validations, the
 final evaluation); the curve's seconds are the training stage's own (validations included).
@@ -35,8 +35,8 @@ def orchestrate(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([str(exe), *args], check=True, text=True, capture_output=True)
 
 
-def run_one(arch: str, workspace: Path, overrides: list[str]) -> dict:
-    if workspace.exists():
+def run_one(arch: str, workspace: Path, overrides: list[str], keep: bool = False) -> dict:
+    if workspace.exists() and not keep:
         shutil.rmtree(workspace)
     sets = [f"--set=model.arch={arch}", *(f"--set={o}" for o in overrides)]
     t0 = time.perf_counter()
@@ -145,13 +145,15 @@ def main() -> None:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--doc", type=Path, default=ROOT / "docs" / "benchmarks.md", help="'-' to skip")
     p.add_argument("--json", type=Path)
+    p.add_argument("--keep", action="store_true",
+                   help="reuse the workspace and its world (a lever's A/B; the wall then has no world)")  # fmt: skip
     p.add_argument("--add", type=Path, action="append", default=[],
                    help="also report the results of an earlier --json (runs measured one at a time)")  # fmt: skip
     args = p.parse_args()
     earlier = [r for path in args.add for r in json.loads(path.read_text())]
     results = []
     for arch in args.arch if args.arch is not None else ([] if args.add else ["esnet", "esnet_m"]):
-        r = run_one(arch, args.workspace / arch, args.overrides)
+        r = run_one(arch, args.workspace / arch, args.overrides, args.keep)
         print(json.dumps({k: v for k, v in r.items() if k != "log_tail"}), flush=True)
         results.append(r)
     if results:
