@@ -76,6 +76,18 @@ def _stage_task(job_path: str, rank: int, world: int, master: tuple[str, int] | 
         dist.destroy_process_group()
 
 
+def _auth_hint(exc: BaseException | None) -> str:
+    """Ray >= 2.59 starts `ray start` clusters with token authentication, and a driver must then say so too."""
+    while exc is not None:
+        if "AuthToken" in str(exc) or type(exc).__name__ == "AuthenticationError":
+            return (
+                " (the cluster wants a token: export RAY_AUTH_MODE=token where orchestrate runs, with the cluster's"
+                " token in ~/.ray/auth_token or $RAY_AUTH_TOKEN)"
+            )
+        exc = exc.__cause__ or exc.__context__
+    return ""
+
+
 class RayExecutor:
     """Connects to Ray (`address`: an existing cluster, 'auto', or None to start one on this machine) and runs
     stages there; `run_stage` blocks its calling thread, so the runner runs independent stages in threads."""
@@ -106,7 +118,7 @@ class RayExecutor:
             ray.init(address=self.address, include_dashboard=False, logging_level="ERROR")
         except (ConnectionError, RuntimeError, ValueError) as exc:
             where = self.address or "a new local cluster"
-            raise ExecutorError(f"cannot start Ray at {where}: {str(exc).splitlines()[0]}") from None
+            raise ExecutorError(f"cannot start Ray at {where}: {str(exc).splitlines()[0]}{_auth_hint(exc)}") from None
         finally:
             for sig, handler in handlers.items():
                 if handler is not None:

@@ -8,12 +8,12 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import socket
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from helpers.net import free_port
 
 pytestmark = pytest.mark.slow
 
@@ -44,12 +44,6 @@ def weights(ws: Path) -> dict[str, str]:
     return {
         p.parent.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted((ws / "stages").glob("*/final.pt"))
     }
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")

@@ -1,6 +1,8 @@
-"""`orchestrate run --executor ray` on a local Ray cluster of this machine: the smoke schedules give the local
-executor's keys and weights bit for bit, independent stages overlap, a killed Ray worker is replaced and its stage
-resumes to the uninterrupted weights, and what Ray cannot do is refused with one line."""
+"""`orchestrate run --executor ray --address ADDR` on a Ray cluster of this machine (`ray start --head`, shared by
+the module's runs as a team shares one): the smoke schedules give the local executor's keys and weights bit for
+bit, independent stages overlap, a killed Ray worker is replaced and its stage resumes to the uninterrupted weights,
+and what Ray cannot do is refused with one line. (A run that starts its own cluster is tests/test_search.py's and
+tests/test_multinode.py's Ray test.)"""
 
 from __future__ import annotations
 
@@ -14,6 +16,7 @@ import time
 from pathlib import Path
 
 import pytest
+from helpers.net import free_port, wait_listening
 
 pytest.importorskip("ray", reason="Ray is an optional extra (make setup installs it)")
 
@@ -26,13 +29,14 @@ ONE_THREAD = ["--set", "runtime.threads=1"]  # the same threads under both execu
 
 def env() -> dict:
     e = {k: v for k, v in os.environ.items() if not k.startswith(("MLFLOW_", "ORCHESTRATE_", "RAY_"))}
-    e.update(PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    # Ray >= 2.59 gives `ray start` clusters token authentication; a driver that does not say so is refused.
+    e.update(PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1", RAY_AUTH_MODE="token")
     return e
 
 
-def orchestrate(*args, ws: Path, expect: int = 0) -> subprocess.CompletedProcess:
+def orchestrate(*args, ws: Path, expect: int = 0, environ: dict | None = None) -> subprocess.CompletedProcess:
     cmd = [sys.executable, "-m", "orchestrator", *map(str, args), "--workspace", str(ws)]
-    done = subprocess.run(cmd, capture_output=True, text=True, env=env(), timeout=600)
+    done = subprocess.run(cmd, capture_output=True, text=True, env=environ or env(), timeout=600)
     assert done.returncode == expect, f"exit {done.returncode}:\n{done.stdout}\n{done.stderr}"
     return done
 
@@ -65,15 +69,35 @@ def stage_runs(ws: Path) -> dict[tuple[str, str], tuple[int, int]]:
 
 
 @pytest.fixture(scope="module")
+def cluster(tmp_path_factory):
+    """`ray start --head --block` for the module, torn down by SIGTERM (its reaper takes the raylet and workers
+    along); each run that joins it saves starting and stopping a cluster of its own, about 10 s here."""
+    port, logs = free_port(), tmp_path_factory.mktemp("ray-head")
+    cmd = [str(Path(sys.executable).with_name("ray")), "start", "--head", "--block", f"--port={port}",
+           "--num-cpus=2", "--include-dashboard=false",
+           "--disable-usage-stats"]  # fmt: skip
+    head = subprocess.Popen(cmd, stdout=open(logs / "out", "w"), stderr=subprocess.STDOUT, env=env())
+    try:
+        wait_listening(port, 120, alive=lambda: head.poll() is None)
+        yield ["--executor", "ray", "--address", f"127.0.0.1:{port}"]
+    finally:
+        head.send_signal(signal.SIGTERM)
+        try:
+            head.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            head.kill()
+
+
+@pytest.fixture(scope="module")
 def local_run(tmp_path_factory):
     ws = tmp_path_factory.mktemp("local")
     orchestrate("run", *SMOKE, *ONE_THREAD, ws=ws)
     return ws
 
 
-def test_smoke_schedules_on_ray_equal_the_local_executor_and_overlap(tmp_path, local_run):
+def test_smoke_schedules_on_ray_equal_the_local_executor_and_overlap(tmp_path, local_run, cluster):
     ws = tmp_path / "ray"
-    done = orchestrate("run", *SMOKE, *ONE_THREAD, "--executor", "ray", ws=ws)
+    done = orchestrate("run", *SMOKE, *ONE_THREAD, *cluster, ws=ws)
     assert weights(ws) == weights(local_run)  # the same keys, the same weights bit for bit
     ray_records, local_records = pipeline_records(ws), pipeline_records(local_run)
     assert {p: r["keys"] for p, r in ray_records.items()} == {p: r["keys"] for p, r in local_records.items()}
@@ -87,7 +111,7 @@ def test_smoke_schedules_on_ray_equal_the_local_executor_and_overlap(tmp_path, l
     (a0, a1), (b0, b1) = runs[("smoke_sf_k", "k")], runs[("smoke_sf_ds_k", "ds")]
     assert a0 < b1 and b0 < a1, runs
     # a second run has nothing to do
-    again = orchestrate("run", *SMOKE, *ONE_THREAD, "--executor", "ray", ws=ws)
+    again = orchestrate("run", *SMOKE, *ONE_THREAD, *cluster, ws=ws)
     assert again.stdout.count("up to date, nothing to run") == 2, again.stdout
 
 
@@ -111,8 +135,8 @@ def long_stage(tmp_path_factory) -> tuple[Path, dict[str, str]]:
     return pipeline, weights(tmp / "reference")
 
 
-def start_on_ray(pipeline: Path, ws: Path, logs: Path) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "orchestrator", "run", str(pipeline), "--executor", "ray", "--workspace", str(ws)]
+def start_on_ray(pipeline: Path, ws: Path, logs: Path, cluster: list[str]) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "orchestrator", "run", str(pipeline), *cluster, "--workspace", str(ws)]
     return subprocess.Popen(cmd, stdout=open(logs / "out", "w"), stderr=open(logs / "err", "w"), env=env())
 
 
@@ -128,10 +152,10 @@ def first_checkpoint(proc: subprocess.Popen, ws: Path, logs: Path) -> Path:
         time.sleep(0.05)
 
 
-def test_a_killed_ray_worker_is_replaced_and_its_stage_resumes_to_the_same_weights(tmp_path, long_stage):
+def test_a_killed_ray_worker_is_replaced_and_its_stage_resumes_to_the_same_weights(tmp_path, long_stage, cluster):
     pipeline, reference = long_stage
     ws = tmp_path / "ray"
-    proc = start_on_ray(pipeline, ws, tmp_path)
+    proc = start_on_ray(pipeline, ws, tmp_path, cluster)
     try:
         stage = first_checkpoint(proc, ws, tmp_path)
         killed = json.loads((stage / "worker-0.json").read_text())
@@ -147,10 +171,10 @@ def test_a_killed_ray_worker_is_replaced_and_its_stage_resumes_to_the_same_weigh
     assert weights(ws) == reference
 
 
-def test_sigterm_to_the_runner_checkpoints_the_ray_stage_and_the_same_command_continues(tmp_path, long_stage):
+def test_sigterm_to_the_runner_checkpoints_the_ray_stage_and_the_same_command_continues(tmp_path, long_stage, cluster):
     pipeline, reference = long_stage
     ws = tmp_path / "ray"
-    proc = start_on_ray(pipeline, ws, tmp_path)
+    proc = start_on_ray(pipeline, ws, tmp_path, cluster)
     try:
         stage = first_checkpoint(proc, ws, tmp_path)
         proc.send_signal(signal.SIGTERM)  # Ray's own SIGTERM handler must not take the runner's place
@@ -161,16 +185,20 @@ def test_sigterm_to_the_runner_checkpoints_the_ray_stage_and_the_same_command_co
     assert "error: stopped; continue with: orchestrate run" in (tmp_path / "err").read_text()
     assert not (stage / "record.json").exists() and not (stage / "stop").exists()
     assert list(stage.glob("checkpoints/state-*.ckpt"))
-    again = orchestrate("run", pipeline, "--executor", "ray", ws=ws)
+    again = orchestrate("run", pipeline, *cluster, ws=ws)
     assert "resuming train" in again.stdout
     assert weights(ws) == reference
 
 
-def test_what_ray_cannot_do_is_one_line_and_exit_2(tmp_path):
+def test_what_ray_cannot_do_is_one_line_and_exit_2(tmp_path, cluster):
     ws = tmp_path / "ws"
     done = orchestrate("run", SMOKE[0], "--address", "127.0.0.1:1", ws=ws, expect=2)
     assert done.stderr.strip() == "error: --address names a Ray cluster: use it with --executor ray"
-    done = orchestrate("run", SMOKE[0], "--executor", "ray", "--set", "runtime.threads=64", ws=ws, expect=2)
+    done = orchestrate("run", SMOKE[0], *cluster, "--set", "runtime.threads=64", ws=ws, expect=2)
     last = done.stderr.strip().splitlines()[-1]
     assert last.startswith("error: stage sf of smoke_sf_k asks for 64 CPU(s)") and "runtime.threads" in last, last
     assert not list((ws / "stages").glob("*/record.json")) and not list((ws / "pipelines").glob("*/*.json"))
+    without_token = {k: v for k, v in env().items() if k != "RAY_AUTH_MODE"}
+    done = orchestrate("run", SMOKE[0], *cluster, ws=ws, expect=2, environ=without_token)
+    last = done.stderr.strip().splitlines()[-1]
+    assert last.startswith("error: cannot start Ray at 127.0.0.1:") and "export RAY_AUTH_MODE=token" in last, last

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pytest
 import requests
+from helpers.net import free_port
 from mlflow import MlflowClient
 
 from orchestrator.tracking import PLACEHOLDER_PREFIX, Tracker
@@ -21,12 +22,6 @@ from orchestrator.tracking import PLACEHOLDER_PREFIX, Tracker
 pytestmark = pytest.mark.slow
 
 MLFLOW_BIN = Path(sys.executable).with_name("mlflow")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Server:

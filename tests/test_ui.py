@@ -15,17 +15,12 @@ from pathlib import Path
 
 import pytest
 import requests
+from helpers.net import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 ORCHESTRATE = Path(sys.executable).with_name("orchestrate")
 SMOKE_SF_K = ROOT / "pipelines" / "smoke" / "sf_k.yaml"
 CHROMIUM = next((p for p in map(shutil.which, ("chromium", "chromium-browser", "google-chrome")) if p), None)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def bare_env(**extra: str) -> dict:
