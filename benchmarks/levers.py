@@ -43,7 +43,6 @@ PAPER_R1 = (0.32, 0.16, 0.08, 0.04, 0.02, 0.01, 0.005)
 class Recipe:
     arch: str = "esnet"
     width: float = 0.25
-    min_ch: int = 1  # no layer thinner than this (width 0.25 leaves 8 and 4 channels at scales 1 and 0)
     lr: float = 5e-4
     sched: str = "constant"  # constant | onecycle | cosine
     warmup: float = 0.05  # fraction of the iterations (onecycle / cosine)
@@ -101,7 +100,7 @@ def train(r: Recipe, train_set, test_set, iterations: int, eval_every: int, seed
     torch.manual_seed(seed)
     torch.set_num_threads(r.threads)
     rng = np.random.default_rng(seed)
-    model = build_model(r.arch, r.width, min_channels=r.min_ch)
+    model = build_model(r.arch, r.width)
     params = model.parameters()
     if r.opt == "adam":
         opt = torch.optim.Adam(params, lr=r.lr, amsgrad=True, weight_decay=r.wd)

@@ -61,7 +61,7 @@ def stage_keys(spec: PipelineSpec, dataset_identity: DatasetIdentity, version: s
     `dataset_identity(dataset, split)` is called with the split the stage reads (its ref's split, or the kind's
     default when the ref names none), so `sf` and `sf:train` key alike.
     """
-    model = spec.model.key_fields()
+    model = spec.model.model_dump(mode="json")
     keys: dict[str, str | None] = {}
     for name in topological_order(spec):
         stage = spec.stages[name]

@@ -111,7 +111,7 @@ def check_from_checkpoints(spec: PipelineSpec) -> None:
     for st in spec.stages.values():
         if st.from_checkpoint is None:
             continue
-        from esnet.models import CheckpointLoadError, describe_checkpoint, read_checkpoint
+        from esnet.models import CheckpointLoadError, read_checkpoint
 
         try:
             ckpt = read_checkpoint(st.from_checkpoint)
@@ -121,11 +121,12 @@ def check_from_checkpoints(spec: PipelineSpec) -> None:
                 f"stage '{st.name}': from_checkpoint {exc} (a file of the authors' code becomes one with "
                 "`orchestrate import-weights --from-authors FILE --arch ARCH --out FILE.pt`)",
             ) from None
-        if not spec.model.holds(ckpt):
+        held, model = (ckpt.get("arch"), ckpt.get("width")), (spec.model.arch, spec.model.width)
+        if held != model:
             raise SpecError(
                 st.checkpoint_at,
-                f"stage '{st.name}': from_checkpoint {st.from_checkpoint} holds {describe_checkpoint(ckpt)}, but the "
-                f"pipeline's model is {spec.model.label()} (set `model:` to the file's network)",
+                f"stage '{st.name}': from_checkpoint {st.from_checkpoint} holds {held[0]} width {held[1]:g}, but the "
+                f"pipeline's model is {model[0]} width {model[1]:g} (set `model:` to the file's network)",
             )
 
 

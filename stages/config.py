@@ -35,25 +35,6 @@ class ModelConfig(Strict):
     arch: Literal["fadnets", "esnet", "esnet_m"] = "esnet"
     width: Annotated[float, Field(gt=0, le=4)] = 1.0
     max_disp: Annotated[int, Field(gt=0, le=1024)] = 192
-    # No layer thinner than this: width 0.25 alone leaves the decoder 8 and 4 channels at half and full resolution
-    # (docs/benchmarks.md, "Session 8"). 1 = width alone; widths >= 1 are unchanged by 16.
-    min_channels: Annotated[int, Field(ge=1, le=256)] = 1
-
-    def key_fields(self) -> dict:
-        out = self.model_dump(mode="json")
-        if self.min_channels == 1:  # the keys of earlier pipelines stay what they were before `min_channels`
-            del out["min_channels"]
-        return out
-
-    def holds(self, ckpt: dict) -> bool:
-        """Whether a checkpoint dict (esnet.models.read_checkpoint) holds this network's shape."""
-        return (ckpt.get("arch"), ckpt.get("width"), ckpt.get("min_channels", 1)) == (
-            self.arch, self.width, self.min_channels
-        )  # fmt: skip
-
-    def label(self) -> str:
-        thin = f" min_channels {self.min_channels}" if self.min_channels != 1 else ""
-        return f"{self.arch} width {self.width:g}{thin}"
 
 
 class Runtime(Strict):
@@ -62,6 +43,9 @@ class Runtime(Strict):
     device: Literal["auto", "cpu", "cuda"] = "auto"
     compile: bool = False
     num_workers: Annotated[int, Field(ge=0, le=64)] = 1
+    # With num_workers 0, decoded training samples stay in memory up to this many MiB (decoding PNGs is 13 % of a
+    # quick-recipe step on 2 cores, docs/benchmarks.md "Session 8"); worker processes decode in parallel instead.
+    cache_mb: Annotated[int, Field(ge=0)] = 2048
     log_every: Annotated[int, Field(ge=1)] = 10
     # Also validate every N steps (not only at round ends): a learning curve. Validation changes no weights.
     val_every: Annotated[int, Field(ge=1)] | None = None

@@ -107,8 +107,7 @@ class Pretrain(_Kind):
 def _model_for(ctx: StageContext, device: torch.device):
     if ctx.upstream is not None:
         return load_model(ctx.upstream, map_location=device)
-    m = ctx.model
-    return build_model(m.arch, m.width, m.max_disp, m.min_channels).to(device)
+    return build_model(ctx.model.arch, ctx.model.width, ctx.model.max_disp).to(device)
 
 
 class Evaluate(_Kind):

@@ -20,7 +20,7 @@ import torch
 from torch import nn
 
 from esnet.data import TrainTransform
-from esnet.models import build_model, describe_checkpoint, read_checkpoint, save_model
+from esnet.models import build_model, read_checkpoint, save_model
 from esnet.progress import Progress
 
 from .base import BEST_CHECKPOINT, STOP_STATE, StageContext, StageResult, StageStopped
@@ -68,10 +68,10 @@ def _kitti_rule(cfg, raw) -> bool:
 
 def _load_upstream(model: nn.Module, ctx: StageContext) -> None:
     ckpt = read_checkpoint(ctx.upstream)
-    if not ctx.model.holds(ckpt):
+    if ckpt["arch"] != ctx.model.arch or ckpt["width"] != ctx.model.width:
         raise ValueError(
-            f"upstream checkpoint {ctx.upstream} holds {describe_checkpoint(ckpt)}, but this stage trains "
-            f"{ctx.model.label()}: start both stages from the same model config"
+            f"upstream checkpoint {ctx.upstream} holds {ckpt['arch']} width {ckpt['width']}, but this stage trains "
+            f"{ctx.model.arch} width {ctx.model.width}: start both stages from the same model config"
         )
     model.load_state_dict(ckpt["state_dict"])
 
@@ -90,8 +90,7 @@ def run_training(
         raise ValueError(f"batch_size {cfg.batch_size} must be divisible by the {ctx.world_size} DDP processes")
     device = set_up(rt, ctx.seed)
     amp = resolve_amp(device, cfg.amp)
-    m = ctx.model
-    model = build_model(m.arch, m.width, m.max_disp, m.min_channels)
+    model = build_model(ctx.model.arch, ctx.model.width, ctx.model.max_disp)
     state = ctx.load_checkpoint()
     if state is None and ctx.upstream is not None:
         _load_upstream(model, ctx)
@@ -104,7 +103,7 @@ def run_training(
 
     transform = TrainTransform(cfg.crop, cfg.jitter, _kitti_rule(cfg, raw), style=cfg.jitter_style,
                                lighting=cfg.lighting, crop_top=cfg.crop_top)  # fmt: skip
-    data = Augmented(raw, transform, cfg.on_bad_sample)
+    data = Augmented(raw, transform, cfg.on_bad_sample, cache_mb=rt.cache_mb if rt.num_workers == 0 else 0)
     val = ctx.dataset(cfg.val) if cfg.val is not None else None
     model.per_view_norm = cfg.view_batchnorm == "per_view"
     select = _Selection(cfg, val, ctx.work_dir / BEST_CHECKPOINT) if cfg.select == "best_val" else None

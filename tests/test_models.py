@@ -43,33 +43,6 @@ def test_width_scales_channels_but_not_the_correlation():
     assert n_params(small) < PAPER_PARAMS["esnet"] / 10
 
 
-def test_min_channels_floors_only_the_thin_layers_and_survives_a_checkpoint(tmp_path):
-    from esnet.models import load_model, read_checkpoint, save_model
-
-    def shapes(m):
-        return {k: tuple(v.shape) for k, v in m.state_dict().items()}
-
-    thin, floored = build_model("esnet", width=0.25), build_model("esnet", width=0.25, min_channels=16)
-    assert thin.iconv[-1].out_channels == 4 and floored.iconv[-1].out_channels == 16  # the full-resolution decoder
-    assert thin.iconv[-2].out_channels == 8 and floored.iconv[-2].out_channels == 16
-    assert floored.encoder.conv3_1.conv1.in_channels == 40 + 16  # redir(32 * 0.25) floored too
-    # every layer already at 16 or more keeps its shape
-    same = [k for k in shapes(thin) if shapes(thin)[k] == shapes(floored)[k]]
-    assert "encoder.conv1.0.weight" in same and len(same) > len(shapes(thin)) // 2
-    assert shapes(build_model("esnet", 1.0, min_channels=16)) == shapes(build_model("esnet", 1.0))  # the paper's
-    save_model(floored, tmp_path / "f.pt")
-    assert read_checkpoint(tmp_path / "f.pt")["min_channels"] == 16
-    back = load_model(tmp_path / "f.pt")
-    assert back.min_channels == 16 and shapes(back) == shapes(floored)
-    save_model(thin, tmp_path / "t.pt")  # a file written before the field loads as min_channels 1
-    old = read_checkpoint(tmp_path / "t.pt")
-    del old["min_channels"]
-    torch.save(old, tmp_path / "old.pt")
-    assert load_model(tmp_path / "old.pt").min_channels == 1
-    with pytest.raises(ValueError, match="min_channels must be >= 1"):
-        build_model("esnet", 0.25, min_channels=0)
-
-
 def test_iconv_equals_the_transposed_convolution_it_replaces():
     torch.manual_seed(0)
     iconv = IConv(7, 5)

@@ -110,7 +110,7 @@ def scratch(tmp_path_factory, store):
 
 
 # ------------------------------------------------------------------------------------------------ stop_at, keys
-def test_existing_stage_keys_are_unchanged_and_stop_at_and_min_channels_enter_a_key_only_when_set():
+def test_existing_stage_keys_are_unchanged_and_stop_at_enters_a_key_only_when_set():
     for path, keys in PINNED.items():
         assert stage_keys(load_pipeline(ROOT / path), plan_identity, "pinned") == keys, path
     cut = load_pipeline(SMOKE / "sf_k.yaml", ["stages.sf.stop_at=5"])
@@ -122,8 +122,6 @@ def test_existing_stage_keys_are_unchanged_and_stop_at_and_min_channels_enter_a_
         keys["sf"],
         PINNED["pipelines/smoke/sf_k.yaml"]["sf"],
     )
-    floored = stage_keys(load_pipeline(SMOKE / "sf_k.yaml", ["model.min_channels=16"]), plan_identity, "pinned")
-    assert floored["sf"] != PINNED["pipelines/smoke/sf_k.yaml"]["sf"]  # min_channels enters the keys only when set
     for path in sorted((ROOT / "pipelines").rglob("*.yaml")):  # no shipped stage carries the field in its key
         try:
             spec = load_pipeline(path)

@@ -9,15 +9,14 @@ model = load_authors_checkpoint("esnet_sceneflow.pth", "esnet")  # the authors' 
 from __future__ import annotations
 
 from .authors import AuthorsCheckpointError, load_authors_checkpoint, to_authors_state_dict
-from .checkpoint import CheckpointLoadError, describe_checkpoint, load_model, read_checkpoint, save_model
+from .checkpoint import CheckpointLoadError, load_model, read_checkpoint, save_model
 from .inference import Prediction, predict
 from .network import ARCHITECTURES, StereoNet, StereoOutput, check_inputs
 
 
-def build_model(name: str, width: float = 1.0, max_disp: int = 192, min_channels: int = 1) -> StereoNet:
-    """Build `fadnets`, `esnet` or `esnet_m`; `width` scales channel counts (1.0 = the paper's model), and no layer
-    gets fewer than `min_channels` (1: width alone decides)."""
-    return StereoNet(name, width=width, max_disp=max_disp, min_channels=min_channels)
+def build_model(name: str, width: float = 1.0, max_disp: int = 192) -> StereoNet:
+    """Build `fadnets`, `esnet` or `esnet_m`; `width` scales channel counts (1.0 = the paper's model)."""
+    return StereoNet(name, width=width, max_disp=max_disp)
 
 
 __all__ = [
@@ -29,7 +28,6 @@ __all__ = [
     "StereoOutput",
     "build_model",
     "check_inputs",
-    "describe_checkpoint",
     "load_authors_checkpoint",
     "load_model",
     "predict",

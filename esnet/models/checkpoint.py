@@ -31,7 +31,6 @@ def model_state(model: StereoNet, **meta: Any) -> dict:
         "arch": model.arch,
         "width": model.width,
         "max_disp": model.max_disp,
-        "min_channels": model.min_channels,
         "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
         "meta": meta,
     }
@@ -59,19 +58,12 @@ def read_checkpoint(path: str | os.PathLike) -> dict:
     return ckpt
 
 
-def describe_checkpoint(ckpt: dict) -> str:
-    """'esnet width 0.25' (and its min_channels where set): the network a checkpoint dict holds, for messages."""
-    thin = ckpt.get("min_channels", 1)
-    return f"{ckpt.get('arch')} width {ckpt.get('width'):g}" + (f" min_channels {thin}" if thin != 1 else "")
-
-
 def load_model(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> StereoNet:
     """Build the checkpoint's architecture and load its weights (strictly: every tensor must match)."""
     ckpt = read_checkpoint(path)
-    thin = ckpt.get("min_channels", 1)  # absent from files written before `min_channels`
-    model = StereoNet(ckpt["arch"], width=ckpt["width"], max_disp=ckpt["max_disp"], min_channels=thin)
+    model = StereoNet(ckpt["arch"], width=ckpt["width"], max_disp=ckpt["max_disp"])
     try:
         model.load_state_dict(ckpt["state_dict"])
     except RuntimeError as exc:
-        raise CheckpointLoadError(f"{path}: weights do not match {describe_checkpoint(ckpt)}: {exc}") from None
+        raise CheckpointLoadError(f"{path}: weights do not match {ckpt['arch']} width {ckpt['width']}: {exc}") from None
     return model.to(map_location)

@@ -77,20 +77,18 @@ class StereoNet(nn.Module):
     forward(left, right): ImageNet-normalised (B, 3, H, W) views, H and W multiples of 64 -> StereoOutput.
     """
 
-    def __init__(self, arch: str = "esnet", width: float = 1.0, max_disp: int = 192, min_channels: int = 1) -> None:
+    def __init__(self, arch: str = "esnet", width: float = 1.0, max_disp: int = 192) -> None:
         super().__init__()
         if arch not in ARCHITECTURES:
             raise ValueError(f"unknown model {arch!r}: expected one of {', '.join(ARCHITECTURES)}")
         if not width > 0:
             raise ValueError(f"width must be > 0, got {width}")
-        if not min_channels >= 1:
-            raise ValueError(f"min_channels must be >= 1, got {min_channels}")
-        self.arch, self.width, self.max_disp, self.min_channels = arch, float(width), int(max_disp), int(min_channels)
+        self.arch, self.width, self.max_disp = arch, float(width), int(max_disp)
         # Training only: BatchNorm statistics per view in the encoder's stem (the authors'), set by the trainer.
         self.per_view_norm = False
 
         def ch(n: int) -> int:
-            return max(self.min_channels, round(n * width))
+            return max(1, round(n * width))
 
         self.encoder = Encoder(ch)
         # Decoder scales 5..0: (input width of upconv, its output, skip width, iconv output).
