@@ -26,18 +26,31 @@ class Augmented(Dataset):
     """Raw dataset + transform, indexed by (sample index, augmentation seed).
 
     on_bad_sample="skip" turns a DataError into a marker that the collate function drops (and counts).
+    cache_mb: decoded raw samples are kept, first come first kept, until they fill this many MiB (the transform
+    copies what it returns, so a kept sample is never changed).
     """
 
-    def __init__(self, raw: Dataset, transform, on_bad_sample: str = "error") -> None:
+    def __init__(self, raw: Dataset, transform, on_bad_sample: str = "error", cache_mb: float = 0) -> None:
         self.raw, self.transform, self.on_bad_sample = raw, transform, on_bad_sample
+        self._kept: dict[int, dict] = {}
+        self._room = int(cache_mb * 2**20)
 
     def __len__(self) -> int:
         return len(self.raw)
 
+    def _sample(self, index: int) -> dict:
+        sample = self._kept.get(index)
+        if sample is None:
+            sample = self.raw[index]
+            size = sum(v.nbytes for v in sample.values() if isinstance(v, np.ndarray))
+            if size <= self._room:
+                self._kept[index], self._room = sample, self._room - size
+        return sample
+
     def __getitem__(self, key: tuple[int, int]) -> dict:
         index, seed = key
         try:
-            return self.transform(self.raw[index], np.random.default_rng(seed))
+            return self.transform(self._sample(index), np.random.default_rng(seed))
         except DataError as exc:
             if self.on_bad_sample == "skip":
                 return {"_bad": str(exc)}

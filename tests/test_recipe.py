@@ -3,6 +3,7 @@ curve (`runtime.val_every`), and exact resume with all of them on."""
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -198,3 +199,28 @@ def test_quick_preset_brings_its_field_defaults_and_a_stages_own_values_win():
     assert FinetuneConfig.model_validate({"data": "k:train", "preset": "quick"}).amp == "auto"
     # The resolved values enter the key: a different jitter is a different stage.
     assert quick.key_fields() != mine.key_fields() and quick.key_fields()["jitter"] == 0.0
+
+
+def test_kept_samples_give_the_batches_of_fresh_reads_and_stay_within_their_budget(sf_root):
+    """The decoded-sample cache (runtime.cache_mb): two epochs of batches equal, tensor for tensor, those read from
+    disk every time; a kept sample is never changed by the transform; and no more is kept than the budget holds."""
+    from esnet.data import SceneFlow, TrainTransform
+    from stages.batches import Augmented, Plan, loader
+
+    raw = SceneFlow(sf_root, split="train")
+    tf = TrainTransform((64, 128), 0.4)
+    plan = Plan(3, 0, len(raw), 4, 2 * len(raw) // 4)  # two epochs: the second draws every sample from the cache
+    fresh, kept = Augmented(raw, tf), Augmented(raw, tf, cache_mb=64)
+    for a, b in zip(loader(fresh, plan, 0, 0), loader(kept, plan, 0, 0), strict=True):
+        assert a["id"] == b["id"]
+        for k in ("left", "right", "left_img", "disparity", "valid"):
+            assert torch.equal(a[k], b[k]), k
+    assert sorted(kept._kept) == list(range(len(raw)))
+    for i, sample in kept._kept.items():  # unchanged by every transform that read it
+        again = raw[i]
+        assert all(np.array_equal(sample[k], again[k]) for k in again if isinstance(again[k], np.ndarray))
+    one = sum(v.nbytes for v in raw[0].values() if isinstance(v, np.ndarray))
+    small = Augmented(raw, tf, cache_mb=2.5 * one / 2**20)
+    for i in range(len(raw)):
+        small[(i, 0)]
+    assert sorted(small._kept) == [0, 1]  # two fit the budget of two and a half
