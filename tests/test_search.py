@@ -30,9 +30,9 @@ SMOKE = ROOT / "pipelines" / "smoke"
 
 # Stage keys before `stop_at` existed (computed with version "pinned"): `stop_at` must never move them. (The
 # quick preset's keys moved twice since, on purpose: its `amp` became `auto`, then its batch 8 of 64x256 crops;
-# the time-to-accuracy run is 2000 iterations.)
+# the time-to-accuracy run is 2500 iterations since decoded samples are kept in memory.)
 PINNED = {
-    "pipelines/bench/time_to_accuracy.yaml": {"sf": "24b2e03505565e24", "sf_test": "f950c1ca375bcc42"},
+    "pipelines/bench/time_to_accuracy.yaml": {"sf": "8a3f90799da62dac", "sf_test": "e324335f2b968a2c"},
     "pipelines/demo/ds_k.yaml": {"ds": "f0b4e920fa3ea2b1", "k": "1020ba47595bcee2", "k_val": "a0e35228925328ca"},
     "pipelines/demo/ds_sf_k.yaml": {"ds": "f0b4e920fa3ea2b1", "sf": "683bc1cac40b8c0b", "k": "2ac71a6c35d14d9a",
                                     "k_val": "075e595c20c1acde"},

@@ -1,7 +1,8 @@
 # Time to accuracy: the product's small-budget recipe (`preset: quick`) for the best quarter-width ESNet this
 # 2-core CPU trains in about 10 minutes, on a fresh synthetic Scene Flow world, scored on 16 unseen test pairs.
-# 2000 iterations fill the 10 minutes on a 2-core AVX2 EPYC in fp32 (session 7); a 2-core AMX Xeon in bf16 trains
-# 4000 in the same time (`--set stages.sf.iterations_per_round=4000`, sessions 5-6).
+# 2500 iterations take 9 minutes of training on a 2-core AVX2 EPYC in fp32, decoded samples kept in memory
+# (session 8; 2000 filled the 10 minutes before); a 2-core AMX Xeon in bf16 trained 4000 in 10 minutes from disk
+# (`--set stages.sf.iterations_per_round=4000`, sessions 5-6).
 # `benchmarks/time_to_accuracy.py` runs it for ESNet and ESNet-M and writes the learning curve to
 # docs/benchmarks.md; `--set model.arch=esnet_m` runs the ESNet-M twin by hand.
 name: time_to_accuracy
@@ -13,5 +14,5 @@ runtime: {num_workers: 0, threads: 2, log_every: 50, checkpoint_every: 500, val_
 datasets:
   sf: {kind: sceneflow, synthetic: {pairs: 1000, seed: 21, size: [384, 192], test_pairs: 16}}
 stages:
-  sf: {kind: train, data: "sf:train", val: "sf:test", preset: quick, iterations_per_round: 2000}
+  sf: {kind: train, data: "sf:train", val: "sf:test", preset: quick, iterations_per_round: 2500}
   sf_test: {kind: evaluate, from: sf, data: "sf:test", visualize: 4}
