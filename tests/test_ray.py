@@ -9,9 +9,11 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -71,10 +73,13 @@ def stage_runs(ws: Path) -> dict[tuple[str, str], tuple[int, int]]:
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory):
     """`ray start --head --block` for the module, torn down by SIGTERM (its reaper takes the raylet and workers
-    along); each run that joins it saves starting and stopping a cluster of its own, about 10 s here."""
+    along); each run that joins it saves starting and stopping a cluster of its own, about 10 s here. Its own
+    temp dir: `ray start` records its address there for later address-less `ray.init()` calls, and that record
+    outlives a SIGTERM, so in /tmp/ray it would send the later tests' local clusters to this dead one."""
     port, logs = free_port(), tmp_path_factory.mktemp("ray-head")
+    temp = tempfile.mkdtemp(prefix="ray-", dir="/tmp")  # short: Ray's socket paths must fit 107 bytes
     cmd = [str(Path(sys.executable).with_name("ray")), "start", "--head", "--block", f"--port={port}",
-           "--num-cpus=2", "--include-dashboard=false",
+           "--num-cpus=2", "--include-dashboard=false", f"--temp-dir={temp}",
            "--disable-usage-stats"]  # fmt: skip
     head = subprocess.Popen(cmd, stdout=open(logs / "out", "w"), stderr=subprocess.STDOUT, env=env())
     try:
@@ -86,6 +91,7 @@ def cluster(tmp_path_factory):
             head.wait(timeout=60)
         except subprocess.TimeoutExpired:
             head.kill()
+        shutil.rmtree(temp, ignore_errors=True)
 
 
 @pytest.fixture(scope="module")
