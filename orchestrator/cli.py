@@ -30,6 +30,11 @@ def _fail(code: int, message: str) -> None:
     sys.exit(code)
 
 
+def _check_address(executor: str, address: str | None) -> None:
+    if address is not None and executor != "ray":
+        _fail(EXIT_BAD_INPUT, "--address names a Ray cluster: use it with --executor ray")
+
+
 def _bad_input_types() -> tuple[type, ...]:
     """Exception types that mean bad input (esnet.errors imports nothing heavy: no torch here)."""
     from .distributed import RendezvousError
@@ -151,8 +156,7 @@ def run(pipelines, workspace, overrides, seeds, wait, nproc, skip_data_check, ex
     from .runner import Runner, plan
     from .store import Workspace, workspace_path
 
-    if address is not None and executor != "ray":
-        _fail(EXIT_BAD_INPUT, "--address names a Ray cluster: use it with --executor ray")
+    _check_address(executor, address)
     if nnodes > 1 and executor == "ray":
         _fail(EXIT_BAD_INPUT, "--nnodes is for the local executor: under Ray, --nproc ranks are placed across nodes")
     rdzv = Rendezvous(nnodes, rdzv_endpoint)
@@ -453,11 +457,8 @@ def sync(workspace):
 
 
 def _check_port_free(host: str, port: int) -> None:
-    """Exit 2 with one line when ``host:port`` cannot be bound (in use, or not an address of this machine).
-
-    The socket sets SO_REUSEADDR, as uvicorn does, so a port in TIME_WAIT counts as free and only a listener
-    (another UI, another server) counts as in use.
-    """
+    """Exit 2 with one line when ``host:port`` cannot be bound (in use, or not an address of this machine). With
+    SO_REUSEADDR, as uvicorn sets it, a port in TIME_WAIT is free: only a listener (another UI, server) is in use."""
     import errno
     import socket
 
@@ -563,6 +564,7 @@ def check(kind, root, split, workers, executor, address):
     from .evaluate import check_dataset
     from .ray_executor import RayExecutor
 
+    _check_address(executor, address)
     report, bad = check_dataset(kind, root, split, workers, RayExecutor(address) if executor == "ray" else None)
     click.echo(report)
     if bad:
@@ -590,8 +592,7 @@ def search(search_file, workspace, full, wait, skip_data_check, executor, addres
     rung's table, the winner and the compute against every candidate run whole. Rerun to continue."""
     from .search import search_command
 
-    if address is not None and executor != "ray":
-        _fail(EXIT_BAD_INPUT, "--address names a Ray cluster: use it with --executor ray")
+    _check_address(executor, address)
     search_command(search_file, workspace, full, wait, skip_data_check, executor, address, click.echo)
 
 

@@ -224,3 +224,9 @@ def test_orchestrate_data_check_with_workers_prints_the_summary(root):
     bad = invoke("--workers", "1")
     assert bad.exit_code == 2 and "(5 unchanged, 1 read, 1 bad) in " in bad.output, bad.output
     assert len([line for line in bad.stderr.splitlines() if line.strip()]) == 1
+
+
+def test_an_address_without_ray_is_refused_before_anything_is_read(root, reads):
+    done = CliRunner().invoke(main, ["data", "check", "sceneflow", str(root), "--address", "127.0.0.1:1"])
+    assert done.exit_code == 2 and reads == []
+    assert done.stderr.strip() == "error: --address names a Ray cluster: use it with --executor ray"
