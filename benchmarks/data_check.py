@@ -27,6 +27,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine  # noqa: E402
 
+from esnet.machine import available_cores  # noqa: E402
+
 SUMMARY = re.compile(r"^checked (\d+) pairs \((\d+) unchanged, (\d+) read.*\) in ([\d.]+) s, (.+)$", re.M)
 
 
@@ -94,7 +96,7 @@ def main() -> None:
             os.utime(f, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000_000))
         rows.append({"run": f"{len(lefts)} touched", **one_check(root, warm_cache, args.workers[-1])})
         print(rows[-1], flush=True)
-    result = {"machine": machine(), "cores": len(os.sched_getaffinity(0)), "pairs": args.pairs, "size": args.size,
+    result = {"machine": machine(), "cores": available_cores(), "pairs": args.pairs, "size": args.size,
               "generate_s": round(gen_s, 1), "load_average": os.getloadavg(), "rows": rows}  # fmt: skip
     print(json.dumps(result, indent=2))
     if args.json:

@@ -19,6 +19,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from esnet.machine import available_cores
+
 # Bump when a check reads a sample differently (new rules in esnet.data): older "good" verdicts no longer count.
 CHECK_VERSION = 1
 PROCESS_THRESHOLD = 500  # with workers left to the default, fewer pairs to read than this are read with threads
@@ -31,13 +33,6 @@ def cache_dir() -> Path:
         return Path(os.environ["ESNET_CACHE_DIR"])
     base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
     return Path(base) / "esnet"
-
-
-def available_cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
 
 
 @dataclass(frozen=True)

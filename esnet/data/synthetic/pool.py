@@ -23,6 +23,7 @@ from esnet.data.synthetic.layouts import (
     _Task,
     _write_manifest,
 )
+from esnet.machine import available_cores
 from esnet.progress import Progress
 
 # Worker processes are fresh interpreters started with subprocess, not multiprocessing: fork deadlocks in
@@ -147,8 +148,7 @@ def generate(
     make = {"sceneflow": _sceneflow_tasks, "drivingstereo": _drivingstereo_tasks, "kitti2015": _kitti_tasks}[kind]
     tasks = make(root, int(pairs), test_pairs, (W, H), int(seed))
     if workers is None:
-        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-        workers = min(cores, len(tasks)) if len(tasks) * W * H > 20 * 256 * 256 else 1
+        workers = min(available_cores(), len(tasks)) if len(tasks) * W * H > 20 * 256 * 256 else 1
     with Progress(len(tasks), f"generating {kind} world", enabled=progress, unit="task") as bar:
         if workers > 1 and sys.executable:  # no interpreter to start (embedded Python): run serially
             _run_parallel(tasks, workers, bar)
