@@ -124,6 +124,13 @@ class TrainConfig(_Optimisation):
             raise ValueError("`iterations_per_round` bounds a preset's rounds; with `rounds`, set `iterations` there")
         return self
 
+    def key_fields(self) -> dict:
+        out = super().key_fields()
+        if self.preset is not None:  # what the preset resolves to: a change to a preset moves its stages' keys
+            out["schedule"] = {"rounds": [r.model_dump(mode="json") for r in self.resolved_rounds()],
+                               "lr": self.resolved_lr()}  # fmt: skip
+        return out
+
     def resolved_rounds(self) -> list[Round]:
         if self.rounds is not None:
             return list(self.rounds)

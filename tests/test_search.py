@@ -29,20 +29,22 @@ ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "pipelines" / "smoke"
 
 # Stage keys before `stop_at` existed (computed with version "pinned"): `stop_at` must never move them. (The
-# quick preset's keys moved twice since, on purpose: its `amp` became `auto`, then its batch 8 of 64x256 crops;
-# the time-to-accuracy run is 2500 iterations since decoded samples are kept in memory.)
+# keys of preset stages moved on purpose since: the quick preset's `amp` became `auto`, then its batch 8 of 64x256
+# crops; the time-to-accuracy run is 2500 iterations since decoded samples are kept in memory; then every preset
+# stage's key took in the schedule its preset resolves to, when quick's loss weights became the paper's four
+# rounds in turn: the sf stages of the smoke pipelines, with explicit rounds, kept theirs.)
 PINNED = {
-    "pipelines/bench/time_to_accuracy.yaml": {"sf": "8a3f90799da62dac", "sf_test": "e324335f2b968a2c"},
-    "pipelines/demo/ds_k.yaml": {"ds": "f0b4e920fa3ea2b1", "k": "1020ba47595bcee2", "k_val": "a0e35228925328ca"},
-    "pipelines/demo/ds_sf_k.yaml": {"ds": "f0b4e920fa3ea2b1", "sf": "683bc1cac40b8c0b", "k": "2ac71a6c35d14d9a",
-                                    "k_val": "075e595c20c1acde"},
-    "pipelines/demo/sf_ds_k.yaml": {"sf_pre": "9e4c5973fa7d5ace", "sf": "7900a6b8ec314da6", "ds": "ce1e179bd3d10b4d",
-                                    "k": "595227f81f8c25e4", "k_val": "8597ebb11fa6e033"},
-    "pipelines/demo/sf_k.yaml": {"sf": "8cd350ab8fce1f1e", "k": "a94be6a26a7da8a4", "k_val": "9e4346c0d97e9feb"},
+    "pipelines/bench/time_to_accuracy.yaml": {"sf": "dce74596d886ccab", "sf_test": "969e56baffd2f851"},
+    "pipelines/demo/ds_k.yaml": {"ds": "f55622ed78140a38", "k": "cd432070210742d8", "k_val": "65f5a0b1f6951780"},
+    "pipelines/demo/ds_sf_k.yaml": {"ds": "f55622ed78140a38", "sf": "815ef10cf940482e", "k": "ecb7295fd5f3d015",
+                                    "k_val": "082b30725a86284f"},
+    "pipelines/demo/sf_ds_k.yaml": {"sf_pre": "9e4c5973fa7d5ace", "sf": "d194a6feb4bc29de", "ds": "1230813f07c8341b",
+                                    "k": "f4bee76de59f9d00", "k_val": "f5f211202e83cbc2"},
+    "pipelines/demo/sf_k.yaml": {"sf": "eaf38b44b8ea70e4", "k": "aa48d43b240e997c", "k_val": "494d96ea54fb4713"},
     "pipelines/demo/sgbm.yaml": {"k_val": "53af1b11c5da6ca9"},
-    "pipelines/smoke/sf_ds_k.yaml": {"sf": "e261c3c60d5f158b", "ds": "afd913cd29b08b62", "k": "529cdc1638fbb5f5",
-                                     "k_val": "32ecaa04df49e3e2"},
-    "pipelines/smoke/sf_k.yaml": {"sf": "e261c3c60d5f158b", "k": "e93cc8f1df572202", "k_val": "52501f1bbe536f5c"},
+    "pipelines/smoke/sf_ds_k.yaml": {"sf": "e261c3c60d5f158b", "ds": "d741e2448d35c695", "k": "28838dcfbf2d7a23",
+                                     "k_val": "05eae5b9f43a07cc"},
+    "pipelines/smoke/sf_k.yaml": {"sf": "e261c3c60d5f158b", "k": "1198edf709b15466", "k_val": "2b3146d3d6c3bbf4"},
 }  # fmt: skip
 
 SEARCH = SMOKE_SEARCH
