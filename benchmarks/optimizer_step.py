@@ -24,7 +24,7 @@ from common import machine  # noqa: E402
 from esnet.allocator import retain_freed_memory  # noqa: E402
 from esnet.losses import supervised_loss  # noqa: E402
 from esnet.models import build_model  # noqa: E402
-from stages.schedule import QUICK_WEIGHTS  # noqa: E402
+from stages.schedule import ROUND_WEIGHTS  # noqa: E402
 
 
 def main() -> None:
@@ -54,7 +54,7 @@ def main() -> None:
             for i in range(args.steps + 2):
                 t0 = time.perf_counter()
                 out = net(left, right)
-                loss = supervised_loss(list(out.disparities), gt, valid, weights=QUICK_WEIGHTS)
+                loss = supervised_loss(list(out.disparities), gt, valid, weights=ROUND_WEIGHTS[0])
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 t1 = time.perf_counter()

@@ -123,20 +123,26 @@ class LRRule(Strict):
 
 
 class Round(Strict):
-    """One round of multi-round training: loss weights for pr0..pr6, a length, an LR rule (restarting each round)."""
+    """One round of multi-round training: loss weights for pr0..pr6, a length, an LR rule (restarting each round).
 
-    weights: list[Annotated[float, Field(ge=0)]]
+    `weights` is one list of seven, or several (phases): the round's iterations split evenly between them in turn,
+    under the round's one LR rule (the paper's rounds of weights in one small-budget run).
+    """
+
+    weights: list[Annotated[float, Field(ge=0)]] | list[list[Annotated[float, Field(ge=0)]]]
     epochs: Annotated[int, Field(gt=0, le=100_000)] | None = None
     iterations: Annotated[int, Field(gt=0, le=100_000_000)] | None = None
     lr_rule: LRRule = LRRule()
 
     @field_validator("weights")
     @classmethod
-    def _seven_weights(cls, w: list[float]) -> list[float]:
-        if len(w) != N_SCALES:
-            raise ValueError(f"expected {N_SCALES} weights (pr0..pr6), got {len(w)}")
-        if not any(x > 0 for x in w):
-            raise ValueError("at least one weight must be > 0")
+    def _seven_weights(cls, w: list) -> list:
+        phases = w if w and isinstance(w[0], list) else [w]
+        for phase in phases:
+            if len(phase) != N_SCALES:
+                raise ValueError(f"expected {N_SCALES} weights (pr0..pr6), got {len(phase)}")
+            if not any(x > 0 for x in phase):
+                raise ValueError("at least one weight must be > 0")
         return w
 
     @model_validator(mode="after")
@@ -144,6 +150,12 @@ class Round(Strict):
         if (self.epochs is None) == (self.iterations is None):
             raise ValueError("a round needs exactly one of `epochs` or `iterations`")
         return self
+
+    def weights_at(self, iteration: int, total: int) -> list[float]:
+        """The weights at (0-based) `iteration` of a round of `total` iterations."""
+        if not isinstance(self.weights[0], list):
+            return self.weights
+        return self.weights[min(len(self.weights) - 1, iteration * len(self.weights) // max(1, total))]
 
 
 Crop = tuple[Annotated[int, Field(gt=0, le=8192)], Annotated[int, Field(gt=0, le=8192)]]

@@ -51,10 +51,10 @@ class Train(_Kind):
         cfg = ctx.config
         max_disp = ctx.model.max_disp
 
-        def loss_fn(out, batch, rnd):
-            preds = [d if w > 0 else None for d, w in zip(out.disparities, rnd.weights, strict=True)]
+        def loss_fn(out, batch, weights):
+            preds = [d if w > 0 else None for d, w in zip(out.disparities, weights, strict=True)]
             res = supervised_loss(
-                preds, batch["disparity"], batch["valid"], weights=rnd.weights, max_disp=max_disp, return_terms=True
+                preds, batch["disparity"], batch["valid"], weights=weights, max_disp=max_disp, return_terms=True
             )
             if cfg.mask_loss == 0 or out.mask_logits is None:
                 return res.total, res.terms
@@ -97,7 +97,7 @@ class Pretrain(_Kind):
         cfg = ctx.config
         loss_cfg = UnsupervisedLossConfig(**cfg.loss.model_dump())
 
-        def loss_fn(out, batch, rnd):
+        def loss_fn(out, batch, weights):  # the photometric loss weighs its scales itself
             res = unsupervised_loss(out.disparities, batch["left_img"], batch["right_img"], loss_cfg)
             return res.total, res.terms
 

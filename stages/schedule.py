@@ -14,7 +14,9 @@ ROUND_WEIGHTS = [
 
 # quick: one round of QUICK_ITERATIONS (or `iterations_per_round`) under a warm-up + cosine LR.
 QUICK_ITERATIONS = 4000
-QUICK_WEIGHTS = ROUND_WEIGHTS[0]  # the paper's first round; flat coarse weights measured no better
+# The paper's four rounds of loss weights in turn, a quarter of the run each, under the one cosine (coarse scales
+# first, then pr0 alone): -0.16 px against its first round's weights throughout (docs/benchmarks.md, "Session 10").
+QUICK_WEIGHTS = ROUND_WEIGHTS
 QUICK_RULE = LRRule(rule="cosine", warmup=0.05, final=0.02)
 
 # preset -> (epochs per round, LR rule, default lr); quick's single round is by iterations.

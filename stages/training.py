@@ -30,8 +30,8 @@ from .config import Round
 from .evaluation import validate
 from .runtime import autocast, resolve_amp, rng_state, set_rng_state, set_up
 
-# loss_fn(model output, batch on device, round) -> (scalar loss, {name: detached scalar})
-LossFn = Callable[[object, dict, Round], tuple[torch.Tensor, dict[str, torch.Tensor]]]
+# loss_fn(model output, batch on device, the round's loss weights now) -> (scalar loss, {name: detached scalar})
+LossFn = Callable[[object, dict, list[float]], tuple[torch.Tensor, dict[str, torch.Tensor]]]
 
 
 @dataclass
@@ -189,7 +189,7 @@ def run_training(
                         batch = _to_device(batch, device)
                         with autocast(device, amp):
                             out = net(batch["left"], batch["right"])
-                            loss, terms = loss_fn(out, batch, rnd)
+                            loss, terms = loss_fn(out, batch, rnd.weights_at(pos.iteration, plan.total))
                         optimiser.zero_grad(set_to_none=True)
                         loss.backward()
                         if cfg.clip_grad_norm is not None:

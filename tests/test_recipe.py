@@ -10,8 +10,8 @@ import torch
 from esnet.data.synthetic import make_pair
 from esnet.losses import mask_loss, occlusion_from_disparity
 from esnet.models import read_checkpoint
-from stages import get_kind
-from stages.config import LRRule
+from stages import StageStopped, get_kind
+from stages.config import LRRule, Round
 from tests.test_stages import TINY, assert_bitwise_equal, context
 
 
@@ -176,15 +176,60 @@ def test_bn_recalibration_averages_the_plans_batches_and_changes_no_learned_weig
     assert not torch.allclose(a[name], b[name])
 
 
+A, B, C, D = ([float(i == j) for j in range(7)] for i in range(4))  # pr0 alone, pr1 alone, ...
+
+
+def test_phased_weights_take_equal_turns_over_the_round():
+    rnd = Round(weights=[A, B, C, D], iterations=10)
+    assert [rnd.weights_at(i, 10) for i in range(10)] == [A, A, A, B, B, C, C, C, D, D]  # i * 4 // 10, by hand
+    assert [Round(weights=A, iterations=3).weights_at(i, 3) for i in range(3)] == [A, A, A]
+    with pytest.raises(ValueError, match="expected 7 weights"):
+        Round(weights=[A, [1.0] * 6], iterations=4)
+    with pytest.raises(ValueError, match="at least one weight"):
+        Round(weights=[A, [0.0] * 7], iterations=4)
+
+
+PHASED = {**RECIPE, "rounds": [{**RECIPE["rounds"][0], "weights": [A, D]}]}
+
+
+def test_a_stage_with_phases_weighs_its_loss_by_the_phase_and_resumes_across_the_turn(tmp_path, sf_root, monkeypatch):
+    import stages.kinds
+
+    seen, real = [], stages.kinds.supervised_loss
+
+    def recording(*args, weights, **kwargs):
+        seen.append(weights)
+        return real(*args, weights=weights, **kwargs)
+
+    monkeypatch.setattr(stages.kinds, "supervised_loss", recording)
+    whole = get_kind("train").run(context(tmp_path, sf_root, config=PHASED, name="whole"))
+    assert seen == [A, A, A, D, D, D]  # 6 iterations, 2 phases
+    calls = {"n": 0}
+
+    def stop_after_two():  # inside the first phase: the resumed run must find the turn by itself
+        calls["n"] += 1
+        return calls["n"] == 2
+
+    seen.clear()
+    with pytest.raises(StageStopped):
+        get_kind("train").run(context(tmp_path, sf_root, config=PHASED, name="cut", stop=stop_after_two))
+    resumed = get_kind("train").run(context(tmp_path, sf_root, config=PHASED, name="cut"))
+    assert seen == [A, A, A, D, D, D]  # a stop checkpoints where it stops: nothing redone, nothing skipped
+    assert_bitwise_equal(
+        read_checkpoint(whole.checkpoint)["state_dict"], read_checkpoint(resumed.checkpoint)["state_dict"]
+    )
+
+
 def test_quick_preset_brings_its_field_defaults_and_a_stages_own_values_win():
     from stages.kinds_config import FinetuneConfig, TrainConfig
-    from stages.schedule import PRESET_FIELDS, QUICK_ITERATIONS
+    from stages.schedule import PRESET_FIELDS, QUICK_ITERATIONS, ROUND_WEIGHTS
 
     quick = TrainConfig.model_validate({"data": "sf:train", "preset": "quick"})
     for field, value in PRESET_FIELDS["quick"].items():
         assert getattr(quick, field) == (tuple(value) if isinstance(value, list) else value)
     (only,) = quick.resolved_rounds()
     assert only.iterations == QUICK_ITERATIONS and only.lr_rule.rule == "cosine" and quick.resolved_lr() == 1e-3
+    assert only.weights == ROUND_WEIGHTS  # the paper's four rounds of weights, in turn, in one run
     mine = TrainConfig.model_validate({"data": "sf:train", "preset": "quick", "jitter": 0.3, "iterations_per_round": 9})
     assert mine.jitter == 0.3 and mine.resolved_rounds()[0].iterations == 9 and mine.amp == "auto"
     # The paper presets bring nothing: their fields keep the authors' defaults.
@@ -199,6 +244,21 @@ def test_quick_preset_brings_its_field_defaults_and_a_stages_own_values_win():
     assert FinetuneConfig.model_validate({"data": "k:train", "preset": "quick"}).amp == "auto"
     # The resolved values enter the key: a different jitter is a different stage.
     assert quick.key_fields() != mine.key_fields() and quick.key_fields()["jitter"] == 0.0
+
+
+def test_a_change_inside_a_preset_moves_the_keys_of_its_stages(monkeypatch):
+    import stages.schedule
+    from stages.kinds_config import TrainConfig
+    from stages.schedule import ROUND_WEIGHTS
+
+    quick = {"data": "sf:train", "preset": "quick"}
+    now = TrainConfig.model_validate(quick).key_fields()
+    assert now["schedule"]["rounds"][0]["weights"] == ROUND_WEIGHTS and now["schedule"]["lr"] == 1e-3
+    monkeypatch.setattr(stages.schedule, "QUICK_WEIGHTS", ROUND_WEIGHTS[0])  # the preset of sessions 5-9
+    before = TrainConfig.model_validate(quick).key_fields()
+    assert before != now and before["schedule"]["rounds"][0]["weights"] == ROUND_WEIGHTS[0]
+    explicit = {"data": "sf:train", "rounds": [{"weights": ROUND_WEIGHTS[0], "iterations": 5}]}
+    assert "schedule" not in TrainConfig.model_validate(explicit).key_fields()  # its rounds are in the key already
 
 
 def test_kept_samples_give_the_batches_of_fresh_reads_and_stay_within_their_budget(sf_root):
