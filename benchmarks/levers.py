@@ -34,9 +34,10 @@ from esnet.losses import mask_loss, supervised_loss  # noqa: E402
 from esnet.models import build_model, save_model  # noqa: E402
 from stages.batches import collate  # noqa: E402
 from stages.evaluation import predictions, validate  # noqa: E402
+from stages.schedule import ROUND_WEIGHTS  # noqa: E402
 from stages.training import precise_batchnorm  # noqa: E402
 
-PAPER_R1 = (0.32, 0.16, 0.08, 0.04, 0.02, 0.01, 0.005)
+PAPER_R1 = tuple(ROUND_WEIGHTS[0])
 
 
 @dataclass
@@ -51,13 +52,14 @@ class Recipe:
     batch: int = 4
     crop_h: int = 128
     crop_w: int = 256
-    weights: str = "paper"  # paper (round-1 weights) | flat (1, .5, .25, ...) | pr0heavy
+    weights: str = "paper"  # paper (round-1 weights) | flat | pr0heavy | r2 | rounds (the paper's 4 in turn)
     jitter: float = 0.4
     amp: str = "off"
     clip: float = 0.0
     mask: float = 0.0  # ESNet-M: weight of the visibility-mask BCE (0 = the paper's implicit mask)
     threads: int = 2
     precise_bn: int = 0  # batches of BatchNorm recalibration before each test pass (the stage's bn_recalibrate)
+    ema: float = 0.0  # also score an exponential moving average of the weights, this decay per step (0 = none)
 
 
 WEIGHTS = {
@@ -66,6 +68,12 @@ WEIGHTS = {
     "pr0heavy": (1.0, 0.5, 0.25, 0.125, 0.0625, 0.03, 0.015),
     "r2": (0.6, 0.32, 0.08, 0.04, 0.02, 0.01, 0.005),
 }
+
+
+def loss_weights(r: Recipe, it: int, total: int) -> tuple[float, ...]:
+    if r.weights == "rounds":  # the paper's four rounds in turn, a quarter of the run each, under one LR schedule
+        return ROUND_WEIGHTS[min(len(ROUND_WEIGHTS) - 1, it * len(ROUND_WEIGHTS) // total)]
+    return WEIGHTS[r.weights]
 
 
 def parse_variant(text: str) -> Recipe:
@@ -107,7 +115,13 @@ def train(r: Recipe, train_set, test_set, iterations: int, eval_every: int, seed
     else:
         opt = torch.optim.AdamW(params, lr=r.lr, weight_decay=r.wd)
     tf = TrainTransform((r.crop_h, r.crop_w), r.jitter)
-    weights = WEIGHTS[r.weights]
+    averaged = None
+    if r.ema:
+        if not r.precise_bn:
+            raise SystemExit("ema needs precise_bn: the averaged copy's BatchNorm statistics are recomputed")
+        from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+
+        averaged = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(r.ema))
     curve, seconds, losses = [], 0.0, []
     model.train()
     for it in range(iterations):
@@ -118,6 +132,7 @@ def train(r: Recipe, train_set, test_set, iterations: int, eval_every: int, seed
             g["lr"] = r.lr * lr_factor(r, it, iterations)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=r.amp == "bf16"):
             out = model(batch["left"], batch["right"])
+            weights = loss_weights(r, it, iterations)
             loss = supervised_loss(list(out.disparities), batch["disparity"], batch["valid"], weights=weights)
             if r.mask and out.mask_logits is not None:
                 loss = loss + r.mask * mask_loss(out.mask_logits, batch["occlusion"])
@@ -126,22 +141,30 @@ def train(r: Recipe, train_set, test_set, iterations: int, eval_every: int, seed
         if r.clip:
             torch.nn.utils.clip_grad_norm_(model.parameters(), r.clip)
         opt.step()
+        if averaged is not None:
+            averaged.update_parameters(model)
         seconds += time.perf_counter() - t0
         losses.append(float(loss.detach()))
         if (it + 1) % eval_every == 0 or it + 1 == iterations:
-            if r.precise_bn:
-                recalibrate(model, train_set, tf, r, rng)
-            m = validate(model, test_set, torch.device("cpu"))
-            model.train()
             point = {"iteration": it + 1, "seconds": round(seconds, 1), "train_loss": float(np.mean(losses[-50:]))}
-            point.update({k: round(m[k], 3) for k in ("epe", "d1_all", "bad2", "mask_auc") if k in m})
-            for name, ds in (extra or {}).items():
-                m = validate(model, ds, torch.device("cpu"))
-                point[name] = {k: round(m[k], 3) for k in ("epe", "d1_all", "bad2")}
+            point.update(score(model, r, train_set, test_set, tf, rng, extra))
+            if averaged is not None:  # the same run's averaged weights, scored beside (training never sees them)
+                point["ema"] = score(averaged.module, r, train_set, test_set, tf, rng, extra)
             model.train()
             print(json.dumps(point), flush=True)
             curve.append(point)
     return curve, model
+
+
+def score(model, r: Recipe, train_set, test_set, tf, rng, extra) -> dict:
+    if r.precise_bn:
+        recalibrate(model, train_set, tf, r, rng)
+    m = validate(model, test_set, torch.device("cpu"))
+    out = {k: round(m[k], 3) for k in ("epe", "d1_all", "bad2", "mask_auc") if k in m}
+    for name, ds in (extra or {}).items():
+        m = validate(model, ds, torch.device("cpu"))
+        out[name] = {k: round(m[k], 3) for k in ("epe", "d1_all", "bad2")}
+    return out
 
 
 def recalibrate(model, train_set, tf, r: Recipe, rng) -> None:
