@@ -15,7 +15,7 @@ ROUND_WEIGHTS = [
 # quick: one round of QUICK_ITERATIONS (or `iterations_per_round`) under a warm-up + cosine LR.
 QUICK_ITERATIONS = 4000
 # The paper's four rounds of loss weights in turn, a quarter of the run each, under the one cosine (coarse scales
-# first, then pr0 alone): -0.16 px against its first round's weights throughout (docs/benchmarks.md, "Session 10").
+# first, then pr0 alone): ESNet -0.20 px, two seeds, against the first round's alone (docs/benchmarks.md, "Session 10").
 QUICK_WEIGHTS = ROUND_WEIGHTS
 QUICK_RULE = LRRule(rule="cosine", warmup=0.05, final=0.02)
 
