@@ -43,22 +43,25 @@ class Position:
 
 @dataclass
 class _Meter:
-    """Running sums between two log points."""
+    """Running sums between two log points; each term averaged over the iterations that had it (a scale drops out
+    of the loss when a phase weighs it 0, and a batch of skipped samples has no terms at all)."""
 
     sums: dict[str, float] = field(default_factory=dict)
+    counts: dict[str, int] = field(default_factory=dict)
     count: int = 0
     since: float = field(default_factory=time.perf_counter)
 
     def add(self, terms: dict[str, float]) -> None:
         for k, v in terms.items():
             self.sums[k] = self.sums.get(k, 0.0) + v
+            self.counts[k] = self.counts.get(k, 0) + 1
         self.count += 1
 
     def flush(self) -> dict[str, float]:
-        out = {k: v / self.count for k, v in self.sums.items()} if self.count else {}
+        out = {k: v / self.counts[k] for k, v in self.sums.items()}
         if self.count:
             out["it_per_s"] = self.count / max(time.perf_counter() - self.since, 1e-9)
-        self.sums, self.count, self.since = {}, 0, time.perf_counter()
+        self.sums, self.counts, self.count, self.since = {}, {}, 0, time.perf_counter()
         return out
 
 
@@ -137,7 +140,7 @@ def run_training(
                     "rng": rng_state(),
                     # The running sums of the next log point, so a resumed run logs the values an uninterrupted
                     # one logs even when checkpoints and log points do not line up.
-                    "meter": {"sums": dict(meter.sums), "count": meter.count},
+                    "meter": {"sums": dict(meter.sums), "counts": dict(meter.counts), "count": meter.count},
                     "best": select.best if select is not None else None,
                 },
                 pos.step,
@@ -175,6 +178,7 @@ def run_training(
             if state is not None and pos.round == r and pos.iteration > 0:
                 saved = state.get("meter") or {}  # absent in checkpoints of earlier versions
                 meter.sums, meter.count = dict(saved.get("sums", {})), int(saved.get("count", 0))
+                meter.counts = dict(saved.get("counts", dict.fromkeys(meter.sums, meter.count)))
             state = None
             if pos.iteration < plan.total and pos.step < end:
                 _train_mode(net, cfg.batchnorm)

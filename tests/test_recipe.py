@@ -220,6 +220,18 @@ def test_a_stage_with_phases_weighs_its_loss_by_the_phase_and_resumes_across_the
     )
 
 
+def test_the_logged_terms_average_over_the_iterations_that_had_them():
+    from stages.training import _Meter
+
+    meter = _Meter()
+    meter.add({"loss": 1.0, "sl1_s1": 2.0})  # a phase that weighs pr1
+    meter.add({"loss": 3.0})  # the next phase: pr0 alone
+    meter.add({})  # a batch whose samples were all skipped
+    out = meter.flush()
+    assert out["loss"] == 2.0 and out["sl1_s1"] == 2.0 and out["it_per_s"] > 0  # by hand: (1+3)/2, 2/1
+    assert meter.flush() == {}
+
+
 def test_quick_preset_brings_its_field_defaults_and_a_stages_own_values_win():
     from stages.kinds_config import FinetuneConfig, TrainConfig
     from stages.schedule import PRESET_FIELDS, QUICK_ITERATIONS, ROUND_WEIGHTS
