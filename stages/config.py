@@ -129,7 +129,7 @@ class Round(Strict):
     under the round's one LR rule (the paper's rounds of weights in one small-budget run).
     """
 
-    weights: list[Annotated[float, Field(ge=0)]] | list[list[Annotated[float, Field(ge=0)]]]
+    weights: list  # checked by hand below: a pydantic union would name its branches in every error's path
     epochs: Annotated[int, Field(gt=0, le=100_000)] | None = None
     iterations: Annotated[int, Field(gt=0, le=100_000_000)] | None = None
     lr_rule: LRRule = LRRule()
@@ -137,13 +137,19 @@ class Round(Strict):
     @field_validator("weights")
     @classmethod
     def _seven_weights(cls, w: list) -> list:
-        phases = w if w and isinstance(w[0], list) else [w]
-        for phase in phases:
+        phased = bool(w) and all(isinstance(p, list) for p in w)
+        if not phased and any(isinstance(p, list) for p in w):
+            raise ValueError("give one list of 7 weights, or a list of such lists (phases), not a mix")
+        for i, phase in enumerate(w if phased else [w]):
+            where = f"phase {i}: " if phased else ""
             if len(phase) != N_SCALES:
-                raise ValueError(f"expected {N_SCALES} weights (pr0..pr6), got {len(phase)}")
+                raise ValueError(f"{where}expected {N_SCALES} weights (pr0..pr6), got {len(phase)}")
+            for j, x in enumerate(phase):
+                if isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x) or x < 0:
+                    raise ValueError(f"{where}weight {j} (pr{j}) must be a number >= 0, got {x!r}")
             if not any(x > 0 for x in phase):
-                raise ValueError("at least one weight must be > 0")
-        return w
+                raise ValueError(f"{where}at least one weight must be > 0")
+        return [[float(x) for x in p] for p in w] if phased else [float(x) for x in w]
 
     @model_validator(mode="after")
     def _one_length(self) -> Round:

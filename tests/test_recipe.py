@@ -185,8 +185,28 @@ def test_phased_weights_take_equal_turns_over_the_round():
     assert [Round(weights=A, iterations=3).weights_at(i, 3) for i in range(3)] == [A, A, A]
     with pytest.raises(ValueError, match="expected 7 weights"):
         Round(weights=[A, [1.0] * 6], iterations=4)
-    with pytest.raises(ValueError, match="at least one weight"):
+    with pytest.raises(ValueError, match="phase 1: at least one weight"):
         Round(weights=[A, [0.0] * 7], iterations=4)
+
+
+@pytest.mark.parametrize(
+    ("weights", "message"),
+    [
+        ([A, [1, 0]], "phase 1: expected 7 weights (pr0..pr6), got 2"),
+        ([1, 0, 0, 0, 0, 0, "x"], "weight 6 (pr6) must be a number >= 0, got 'x'"),
+        ([A, [1, 0, 0, -1, 0, 0, 0]], "phase 1: weight 3 (pr3) must be a number >= 0, got -1"),
+        ([A, 3], "give one list of 7 weights, or a list of such lists (phases), not a mix"),
+    ],
+)
+def test_bad_weights_name_the_phase_and_the_weight_at_the_field_itself(weights, message):
+    from pydantic import ValidationError
+
+    from stages.kinds_config import TrainConfig
+
+    with pytest.raises(ValidationError) as err:
+        TrainConfig.model_validate({"data": "sf:train", "rounds": [{"weights": weights, "iterations": 4}]})
+    (only,) = err.value.errors()
+    assert only["loc"] == ("rounds", 0, "weights") and only["msg"] == f"Value error, {message}"
 
 
 PHASED = {**RECIPE, "rounds": [{**RECIPE["rounds"][0], "weights": [A, D]}]}
