@@ -33,6 +33,7 @@ from esnet.data.synthetic import generate  # noqa: E402
 from esnet.losses import mask_loss, supervised_loss  # noqa: E402
 from esnet.models import build_model, save_model  # noqa: E402
 from stages.batches import collate  # noqa: E402
+from stages.config import Round  # noqa: E402
 from stages.evaluation import predictions, validate  # noqa: E402
 from stages.schedule import ROUND_WEIGHTS  # noqa: E402
 from stages.training import precise_batchnorm  # noqa: E402
@@ -68,12 +69,6 @@ WEIGHTS = {
     "pr0heavy": (1.0, 0.5, 0.25, 0.125, 0.0625, 0.03, 0.015),
     "r2": (0.6, 0.32, 0.08, 0.04, 0.02, 0.01, 0.005),
 }
-
-
-def loss_weights(r: Recipe, it: int, total: int) -> tuple[float, ...]:
-    if r.weights == "rounds":  # the paper's four rounds in turn, a quarter of the run each, under one LR schedule
-        return ROUND_WEIGHTS[min(len(ROUND_WEIGHTS) - 1, it * len(ROUND_WEIGHTS) // total)]
-    return WEIGHTS[r.weights]
 
 
 def parse_variant(text: str) -> Recipe:
@@ -115,6 +110,9 @@ def train(r: Recipe, train_set, test_set, iterations: int, eval_every: int, seed
     else:
         opt = torch.optim.AdamW(params, lr=r.lr, weight_decay=r.wd)
     tf = TrainTransform((r.crop_h, r.crop_w), r.jitter)
+    # `rounds`: the paper's four in turn, a quarter of the run each, under one LR schedule (as `preset: quick`)
+    phases = ROUND_WEIGHTS if r.weights == "rounds" else list(WEIGHTS[r.weights])
+    schedule = Round(weights=phases, iterations=iterations)
     averaged = None
     if r.ema:
         if not r.precise_bn:
@@ -132,7 +130,7 @@ def train(r: Recipe, train_set, test_set, iterations: int, eval_every: int, seed
             g["lr"] = r.lr * lr_factor(r, it, iterations)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=r.amp == "bf16"):
             out = model(batch["left"], batch["right"])
-            weights = loss_weights(r, it, iterations)
+            weights = schedule.weights_at(it, iterations)
             loss = supervised_loss(list(out.disparities), batch["disparity"], batch["valid"], weights=weights)
             if r.mask and out.mask_logits is not None:
                 loss = loss + r.mask * mask_loss(out.mask_logits, batch["occlusion"])
