@@ -26,7 +26,7 @@ from dataclasses import asdict, dataclass
 import cv2
 import numpy as np
 
-__all__ = ["SGBMParams", "effective_num_disparities", "fill_holes", "sgbm_disparity"]
+__all__ = ["SGBMParams", "effective_num_disparities", "fill_holes", "sgbm_disparity", "sgbm_matches"]
 
 
 @dataclass(frozen=True)
@@ -93,12 +93,15 @@ def fill_holes(disparity: np.ndarray, invalid: np.ndarray) -> np.ndarray:
     return np.where(source < w, out, np.float32(0)).astype(np.float32)
 
 
-def sgbm_disparity(left: np.ndarray, right: np.ndarray, params: SGBMParams | None = None, **overrides) -> np.ndarray:
-    """Dense left disparity of a rectified pair by OpenCV's StereoSGBM (MODE_HH), holes filled.
+def sgbm_matches(
+    left: np.ndarray, right: np.ndarray, params: SGBMParams | None = None, **overrides
+) -> tuple[np.ndarray, np.ndarray]:
+    """StereoSGBM's own matches of a rectified pair (MODE_HH), holes left open: the confident pixels only.
 
-    left, right: (H, W, 3) RGB, uint8 or float in [0, 1] (raw images, not ImageNet-normalised).
-    params: SGBMParams (defaults: the module docstring's reference); keyword `overrides` replace its fields.
-    Returns float32 (H, W) disparity in pixels (>= ``min_disparity``, finite everywhere).
+    left, right: (H, W, 3) RGB, uint8 or float in [0, 1]. params / `overrides`: as :func:`sgbm_disparity`.
+    Returns ``(disparity, valid)``: float32 (H, W) in pixels (0 where invalid) and bool (H, W), False where
+    OpenCV rejected the match (uniqueness, left-right check, speckle filter) or could not search (the left band).
+    Used as sparse proxy labels for unsupervised adaptation (``pretrain``'s ``proxy_loss``).
     """
     p = params or SGBMParams()
     if overrides:
@@ -122,4 +125,16 @@ def sgbm_disparity(left: np.ndarray, right: np.ndarray, params: SGBMParams | Non
     )
     raw = matcher.compute(lt, rt)  # int16, px x 16; invalid: (min_disparity - 1) x 16
     disparity = raw.astype(np.float32) / 16.0
-    return fill_holes(disparity, disparity < p.min_disparity)
+    valid = disparity >= p.min_disparity
+    return np.where(valid, disparity, np.float32(0)).astype(np.float32), valid
+
+
+def sgbm_disparity(left: np.ndarray, right: np.ndarray, params: SGBMParams | None = None, **overrides) -> np.ndarray:
+    """Dense left disparity of a rectified pair by OpenCV's StereoSGBM (MODE_HH), holes filled.
+
+    left, right: (H, W, 3) RGB, uint8 or float in [0, 1] (raw images, not ImageNet-normalised).
+    params: SGBMParams (defaults: the module docstring's reference); keyword `overrides` replace its fields.
+    Returns float32 (H, W) disparity in pixels (>= ``min_disparity``, finite everywhere).
+    """
+    disparity, valid = sgbm_matches(left, right, params, **overrides)
+    return fill_holes(disparity, ~valid)

@@ -13,6 +13,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler, default_collate
 
+from esnet.classical import SGBMParams, sgbm_matches
 from esnet.data import DataError
 
 
@@ -55,6 +56,26 @@ class Augmented(Dataset):
             if self.on_bad_sample == "skip":
                 return {"_bad": str(exc)}
             raise
+
+
+class WithProxies(Dataset):
+    """`raw`'s pairs with StereoSGBM's confident matches on their images as sparse labels (`proxy`, float32 px,
+    `proxy_valid`, bool; both (H, W)), for `pretrain`'s `proxy_loss`. Any ground truth is dropped first, so a
+    stage fed through this cannot read it. Kept samples (Augmented's cache) keep their labels: SGBM runs once per
+    pair while the cache has room."""
+
+    _GROUND_TRUTH = ("disparity", "valid", "valid_noc", "occlusion", "fg")
+
+    def __init__(self, raw: Dataset, params: SGBMParams) -> None:
+        self.raw, self.params = raw, params
+
+    def __len__(self) -> int:
+        return len(self.raw)
+
+    def __getitem__(self, index: int) -> dict:
+        sample = {k: v for k, v in self.raw[index].items() if k not in self._GROUND_TRUTH}
+        sample["proxy"], sample["proxy_valid"] = sgbm_matches(sample["left"], sample["right"], self.params)
+        return sample
 
 
 def collate(items: list[dict]) -> dict:

@@ -14,6 +14,7 @@ from esnet.models import build_model, load_model
 from esnet.progress import Progress
 
 from .base import StageContext, StageResult, StageStopped
+from .batches import WithProxies
 from .evaluation import predictions, score, sgbm_predictions, visualize_pair
 from .kinds_config import (
     BenchmarkConfig,
@@ -23,6 +24,7 @@ from .kinds_config import (
     TrainConfig,
 )
 from .runtime import set_up
+from .schedule import ROUND_WEIGHTS
 from .training import run_training
 from .traits import NEEDS_GROUND_TRUTH, TRAINS
 
@@ -88,7 +90,8 @@ class Finetune(Train):
 
 
 class Pretrain(_Kind):
-    """Unsupervised photometric pre-training: SSIM + L1 reconstruction of the left view, edge-aware smoothness."""
+    """Unsupervised photometric pre-training: SSIM + L1 reconstruction of the left view, edge-aware smoothness;
+    with `proxy_loss`, also a smooth L1 towards StereoSGBM's confident matches on the same images."""
 
     name = "pretrain"
     Config = PretrainConfig
@@ -96,12 +99,27 @@ class Pretrain(_Kind):
     def run(self, ctx: StageContext) -> StageResult:
         cfg = ctx.config
         loss_cfg = UnsupervisedLossConfig(**cfg.loss.model_dump())
+        max_disp = ctx.model.max_disp
 
         def loss_fn(out, batch, weights):  # the photometric loss weighs its scales itself
             res = unsupervised_loss(out.disparities, batch["left_img"], batch["right_img"], loss_cfg)
-            return res.total, res.terms
+            if cfg.proxy_loss == 0:
+                return res.total, res.terms
+            proxy = supervised_loss(
+                list(out.disparities), batch["proxy"], batch["proxy_valid"], weights=PROXY_WEIGHTS, max_disp=max_disp
+            )
+            return res.total + cfg.proxy_loss * proxy, {**res.terms, "proxy_sl1": proxy.detach()}
 
-        return run_training(ctx, [cfg.as_round()], cfg.lr, loss_fn, needs_ground_truth=self.needs_ground_truth)
+        labels = (lambda raw: WithProxies(raw, cfg.proxy_sgbm.params())) if cfg.proxy_loss else None
+        return run_training(
+            ctx, [cfg.as_round()], cfg.lr, loss_fn, needs_ground_truth=self.needs_ground_truth, labels=labels
+        )
+
+
+# Every scale, as the paper's first round: as good as pr0 alone when adapting trained weights (2.27 against
+# 2.23 px, two seeds, docs/benchmarks.md), and a network from scratch learns too (pr0 alone starts behind a ReLU
+# that is dead at initialisation).
+PROXY_WEIGHTS = ROUND_WEIGHTS[0]
 
 
 def _model_for(ctx: StageContext, device: torch.device):

@@ -171,38 +171,6 @@ class UnsupervisedLoss(Strict):
     padding: Literal["border", "zeros"] = "border"
 
 
-class PretrainConfig(_Optimisation):
-    """Unsupervised photometric pre-training: needs no ground truth (`val`, if given, reports EPE)."""
-
-    epochs: Annotated[int, Field(gt=0, le=100_000)] | None = None
-    iterations: Annotated[int, Field(gt=0, le=100_000_000)] | None = None
-    lr: Annotated[float, Field(gt=0, le=1)] = 1e-4
-    lr_rule: LRRule = LRRule()
-    loss: UnsupervisedLoss = UnsupervisedLoss()
-
-    @model_validator(mode="before")
-    @classmethod
-    def _default_length(cls, data):
-        if isinstance(data, dict) and data.get("epochs") is None and data.get("iterations") is None:
-            data = {**data, "epochs": 30}  # the paper's 30 epochs
-        return data
-
-    @model_validator(mode="after")
-    def _one_length(self) -> PretrainConfig:
-        if self.epochs is not None and self.iterations is not None:
-            raise ValueError("give one of `epochs` or `iterations`, not both")
-        return self
-
-    def total_iterations(self) -> int | None:
-        return self.iterations
-
-    def as_round(self) -> Round:
-        """Pre-training as a single round (weights unused by the photometric loss)."""
-        return Round(
-            weights=[1, 1, 1, 1, 0, 0, 0], epochs=self.epochs, iterations=self.iterations, lr_rule=self.lr_rule
-        )
-
-
 class SGBMConfig(Strict):
     """OpenCV StereoSGBM (MODE_HH) parameters of `method: sgbm`; defaults: esnet.classical's reference.
     `p1`/`p2` unset: 8 * 3 * block_size**2 and 32 * 3 * block_size**2."""
@@ -233,6 +201,48 @@ class SGBMConfig(Strict):
         from esnet.classical import SGBMParams
 
         return SGBMParams(**self.model_dump())
+
+
+class PretrainConfig(_Optimisation):
+    """Unsupervised photometric pre-training: needs no ground truth (`val`, if given, reports EPE)."""
+
+    epochs: Annotated[int, Field(gt=0, le=100_000)] | None = None
+    iterations: Annotated[int, Field(gt=0, le=100_000_000)] | None = None
+    lr: Annotated[float, Field(gt=0, le=1)] = 1e-4
+    lr_rule: LRRule = LRRule()
+    loss: UnsupervisedLoss = UnsupervisedLoss()
+    # Ours: weight of a smooth L1 between pr0 and StereoSGBM's confident matches on the same (unlabeled) images
+    # (`proxy_sgbm` its parameters); 0 = photometric only (the paper's). Never reads ground truth.
+    proxy_loss: Annotated[float, Field(ge=0)] = 0.0
+    proxy_sgbm: SGBMConfig = SGBMConfig()
+
+    @model_validator(mode="before")
+    @classmethod
+    def _default_length(cls, data):
+        if isinstance(data, dict) and data.get("epochs") is None and data.get("iterations") is None:
+            data = {**data, "epochs": 30}  # the paper's 30 epochs
+        return data
+
+    @model_validator(mode="after")
+    def _one_length(self) -> PretrainConfig:
+        if self.epochs is not None and self.iterations is not None:
+            raise ValueError("give one of `epochs` or `iterations`, not both")
+        return self
+
+    def total_iterations(self) -> int | None:
+        return self.iterations
+
+    def key_fields(self) -> dict:
+        out = super().key_fields()
+        if self.proxy_loss == 0:  # photometric only: the keys stay what they were before proxies existed
+            del out["proxy_loss"], out["proxy_sgbm"]
+        return out
+
+    def as_round(self) -> Round:
+        """Pre-training as a single round (weights unused by the photometric loss)."""
+        return Round(
+            weights=[1, 1, 1, 1, 0, 0, 0], epochs=self.epochs, iterations=self.iterations, lr_rule=self.lr_rule
+        )
 
 
 class EvaluateConfig(_DataFields):

@@ -43,7 +43,10 @@ PRESET_FIELDS: dict[str, dict] = {
         # (docs/benchmarks.md, "The levers"); 256 wide keeps the matches of large disparities inside the crop.
         "batch_size": 8,
         "crop": [64, 256],
-        "mask_loss": 0.5,
+        # ESNet-M: 0.5 left its mask at AUC 0.86 and 0.83 (two seeds) after the 2500 iterations of the time-to-
+        # accuracy run, 1.5 reached 0.91 and 0.88; its EPE moved -0.19 and +0.39 px (docs/benchmarks.md,
+        # "Session 11"). ESNet has no mask.
+        "mask_loss": 1.5,
         "bn_recalibrate": 100,
         "view_batchnorm": "joint",  # what the time-to-accuracy runs measured; one pass is faster on a CPU
     },
@@ -51,10 +54,11 @@ PRESET_FIELDS: dict[str, dict] = {
 
 
 # A `pretrain` stage that starts from trained weights adapts them to new (unlabeled) images; these defaults replace
-# the paper's pre-training ones there. BatchNorm frozen: batch-1 statistics of a few target crops otherwise overwrite
-# what supervision taught (docs/benchmarks.md, "Unsupervised adaptation": EPE 2.69 -> 2.09 +- 0.44 px frozen
-# against 2.51 +- 0.03 px training BatchNorm, four seeds).
-ADAPTATION_FIELDS: dict[str, object] = {"batchnorm": "frozen"}
+# the paper's pre-training ones there (docs/benchmarks.md, "Unsupervised adaptation"). BatchNorm frozen: batch-1
+# statistics of a few target crops otherwise overwrite what supervision taught (EPE 2.69 -> 2.09 +- 0.44 px frozen
+# against 2.51 +- 0.03 px training BatchNorm, four seeds). StereoSGBM's confident matches as labels beside the
+# photometric loss: -0.14 px on synthetic KITTI and -1.6 px on synthetic DrivingStereo, two seeds each.
+ADAPTATION_FIELDS: dict[str, object] = {"batchnorm": "frozen", "proxy_loss": 1.0}
 
 
 def preset_rounds(preset: str, iterations: int | None = None) -> list[Round]:

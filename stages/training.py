@@ -18,6 +18,7 @@ from pathlib import Path
 
 import torch
 from torch import nn
+from torch.utils.data import Dataset
 
 from esnet.data import TrainTransform
 from esnet.models import build_model, read_checkpoint, save_model
@@ -80,9 +81,15 @@ def _load_upstream(model: nn.Module, ctx: StageContext) -> None:
 
 
 def run_training(
-    ctx: StageContext, rounds: list[Round], lr: float, loss_fn: LossFn, needs_ground_truth: bool
+    ctx: StageContext,
+    rounds: list[Round],
+    lr: float,
+    loss_fn: LossFn,
+    needs_ground_truth: bool,
+    labels: Callable[[Dataset], Dataset] | None = None,
 ) -> StageResult:
-    """Train ctx's model through `rounds` on `ctx.config.data`, validating on `ctx.config.val` after each round."""
+    """Train ctx's model through `rounds` on `ctx.config.data`, validating on `ctx.config.val` after each round.
+    `labels` wraps the raw training data (e.g. stages.batches.WithProxies) before the transform."""
     cfg, rt = ctx.config, ctx.config.runtime
     raw = ctx.dataset(cfg.data)
     if needs_ground_truth and not raw.has_ground_truth:
@@ -106,7 +113,8 @@ def run_training(
 
     transform = TrainTransform(cfg.crop, cfg.jitter, _kitti_rule(cfg, raw), style=cfg.jitter_style,
                                lighting=cfg.lighting, crop_top=cfg.crop_top)  # fmt: skip
-    data = Augmented(raw, transform, cfg.on_bad_sample, cache_mb=rt.cache_mb if rt.num_workers == 0 else 0)
+    kept = rt.cache_mb if rt.num_workers == 0 else 0
+    data = Augmented(raw if labels is None else labels(raw), transform, cfg.on_bad_sample, cache_mb=kept)
     val = ctx.dataset(cfg.val) if cfg.val is not None else None
     model.per_view_norm = cfg.view_batchnorm == "per_view"
     select = _Selection(cfg, val, ctx.work_dir / BEST_CHECKPOINT) if cfg.select == "best_val" else None

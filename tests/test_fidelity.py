@@ -248,12 +248,15 @@ def test_pretrain_from_trained_weights_adapts_with_frozen_batchnorm(tmp_path):
         "  pre: {kind: pretrain, data: k:train, iterations: 2}\n"
         "  sup: {kind: train, from: pre, data: k:train, preset: quick, iterations_per_round: 2}\n"
         "  adapt: {kind: pretrain, from: sup, data: k:train, iterations: 2}\n"
-        "  adapt_bn: {kind: pretrain, from: sup, data: k:train, iterations: 2, batchnorm: train}\n"
+        "  adapt_bn: {kind: pretrain, from: sup, data: k:train, iterations: 2, batchnorm: train, proxy_loss: 0}\n"
     )
     stages = load_pipeline(tmp_path / "p.yaml").stages
     assert stages["pre"].config.batchnorm == "train"  # the paper's pre-training from scratch
+    assert stages["pre"].config.proxy_loss == 0  # photometric only, as the paper
     assert stages["adapt"].config.batchnorm == "frozen"  # adaptation of trained weights
+    assert stages["adapt"].config.proxy_loss == 1.0  # with SGBM's confident matches as labels
     assert stages["adapt_bn"].config.batchnorm == "train"  # a stage's own value wins
+    assert stages["adapt_bn"].config.proxy_loss == 0
 
 
 def test_frozen_batchnorm_stays_frozen_through_validations_inside_a_round(tmp_path, sf_root):

@@ -34,13 +34,13 @@ SMOKE = ROOT / "pipelines" / "smoke"
 # stage's key took in the schedule its preset resolves to, when quick's loss weights became the paper's four
 # rounds in turn: the sf stages of the smoke pipelines, with explicit rounds, kept theirs.)
 PINNED = {
-    "pipelines/bench/time_to_accuracy.yaml": {"sf": "dce74596d886ccab", "sf_test": "969e56baffd2f851"},
-    "pipelines/demo/ds_k.yaml": {"ds": "f55622ed78140a38", "k": "cd432070210742d8", "k_val": "65f5a0b1f6951780"},
-    "pipelines/demo/ds_sf_k.yaml": {"ds": "f55622ed78140a38", "sf": "815ef10cf940482e", "k": "ecb7295fd5f3d015",
-                                    "k_val": "082b30725a86284f"},
-    "pipelines/demo/sf_ds_k.yaml": {"sf_pre": "9e4c5973fa7d5ace", "sf": "d194a6feb4bc29de", "ds": "1230813f07c8341b",
-                                    "k": "f4bee76de59f9d00", "k_val": "f5f211202e83cbc2"},
-    "pipelines/demo/sf_k.yaml": {"sf": "eaf38b44b8ea70e4", "k": "aa48d43b240e997c", "k_val": "494d96ea54fb4713"},
+    "pipelines/bench/time_to_accuracy.yaml": {"sf": "66febf35e140f0d3", "sf_test": "4a5bc203e8af2d97"},
+    "pipelines/demo/ds_k.yaml": {"ds": "ef3302df25185952", "k": "467d7f74702fcaff", "k_val": "f37dcdc817d68136"},
+    "pipelines/demo/ds_sf_k.yaml": {"ds": "ef3302df25185952", "sf": "de35f17a5c3d140e", "k": "77cfd689eb730c17",
+                                    "k_val": "3be82a465c0cb61e"},
+    "pipelines/demo/sf_ds_k.yaml": {"sf_pre": "9e4c5973fa7d5ace", "sf": "9f6ee15fb78d1a6f", "ds": "3d7512af50a2ceac",
+                                    "k": "b123081f90366f8f", "k_val": "5ec740c5ecf1a4a1"},
+    "pipelines/demo/sf_k.yaml": {"sf": "95a85bf1082e00af", "k": "2cf59de38e51c8b5", "k_val": "360306ebb7906513"},
     "pipelines/demo/sgbm.yaml": {"k_val": "53af1b11c5da6ca9"},
     "pipelines/smoke/sf_ds_k.yaml": {"sf": "e261c3c60d5f158b", "ds": "d741e2448d35c695", "k": "28838dcfbf2d7a23",
                                      "k_val": "05eae5b9f43a07cc"},

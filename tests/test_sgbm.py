@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from esnet.classical import SGBMParams, effective_num_disparities, fill_holes, sgbm_disparity
+from esnet.classical import SGBMParams, effective_num_disparities, fill_holes, sgbm_disparity, sgbm_matches
 from esnet.data.synthetic import generate
 from orchestrator.cli import main
 from orchestrator.graph import plan_identity, stage_keys
@@ -34,6 +34,19 @@ def test_sgbm_recovers_a_constant_disparity():
     assert np.abs(pred - d).mean() < 0.1
     # float RGB in [0, 1] is the same image
     np.testing.assert_array_equal(sgbm_disparity(left / 255.0, right / 255.0), pred)
+
+
+def test_sgbm_matches_leave_the_unmatched_pixels_open_and_the_dense_map_fills_them():
+    h, w, d = 64, 160, 9
+    scene = _textured(h, w + d)
+    left, right = scene[:, :w], scene[:, d : d + w]
+    disp, valid = sgbm_matches(left, right, num_disparities=16)
+    assert disp.dtype == np.float32 and valid.dtype == bool and disp.shape == valid.shape == (h, w)
+    assert not valid[:, :15].any()  # the band left of the search range cannot be matched
+    inner = valid[:, :-1]  # OpenCV keeps 0s in the last column; the losses drop disparities of 0
+    assert inner[:, 16:].mean() > 0.9 and np.abs(disp[:, :-1][inner] - d).max() < 1.0  # what is kept is right
+    assert (disp[~valid] == 0).all()
+    np.testing.assert_array_equal(sgbm_disparity(left, right, num_disparities=16), fill_holes(disp, ~valid))
 
 
 def test_sgbm_recovers_a_planar_disparity():

@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from pydantic import ValidationError
@@ -262,3 +263,37 @@ def test_train_refuses_data_without_ground_truth(tmp_path, kitti_root):
     ctx = LocalContext("t", cfg, ModelConfig(width=0.0625), tmp_path, {"k": lambda s: KITTI2015(kitti_root, s)})
     with pytest.raises(ValueError, match="data: k:test has no ground truth"):
         get_kind("train").run(ctx)
+
+
+def test_proxy_labels_come_from_the_images_alone_and_pretrain_learns_them(tmp_path, sf_root):
+    from esnet.classical import SGBMParams, fill_holes, sgbm_matches
+    from stages.batches import WithProxies
+
+    raw = SceneFlow(sf_root, split="train")
+    sample = WithProxies(raw, SGBMParams(num_disparities=64))[3]
+    assert not {"disparity", "valid", "occlusion"} & sample.keys()  # the stage cannot read the ground truth
+    proxy, valid = sgbm_matches(raw[3]["left"], raw[3]["right"], num_disparities=64)
+    np.testing.assert_array_equal(sample["proxy"], proxy)
+    np.testing.assert_array_equal(sample["proxy_valid"], valid)
+    truth, dense = raw[3], fill_holes(proxy, ~valid)  # dense: what `method: sgbm` scores
+    err = np.abs(proxy - truth["disparity"])
+    kept_err = err[valid & truth["valid"]].mean()
+    dense_err = np.abs(dense - truth["disparity"])[truth["valid"]].mean()
+    assert 0.3 < valid.mean() < 1 and kept_err < 0.7 * dense_err  # the kept matches are the confident ones
+
+    # The proxy term alone (no photometric loss), from scratch: the network fits SGBM's matches.
+    config = {"data": "sf:train", "iterations": 40, "lr": 2e-3, "proxy_loss": 1.0,
+              "proxy_sgbm": {"num_disparities": 64}, "loss": {"lambda_pe": 0, "lambda_sm": 0},
+              **TINY, "batch_size": 4, "crop": [128, 256]}  # fmt: skip
+    ctx = context(tmp_path, sf_root, "pretrain", config, name="proxy")
+    get_kind("pretrain").run(ctx)
+    curve = [v for _, k, v in ctx.metrics if k == "train/proxy_sl1"]
+    assert len(curve) == 40 and np.mean(curve[-5:]) < 0.75 * np.mean(curve[:5])  # 0.66 on the reference machine
+
+
+def test_pretrain_keys_hold_the_proxy_only_when_it_is_on():
+    base = {"data": "k:train", "iterations": 10}
+    off = get_kind("pretrain").Config.model_validate(base).key_fields()
+    on = get_kind("pretrain").Config.model_validate({**base, "proxy_loss": 0.5}).key_fields()
+    assert "proxy_loss" not in off and "proxy_sgbm" not in off  # photometric stages keep their keys
+    assert on["proxy_loss"] == 0.5 and on["proxy_sgbm"]["num_disparities"] == 128

@@ -34,7 +34,7 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 _MEAN = np.asarray(IMAGENET_MEAN, np.float32)
 _STD = np.asarray(IMAGENET_STD, np.float32)
-_MASK_KEYS = ("valid", "valid_noc", "occlusion", "fg")
+_MASK_KEYS = ("valid", "valid_noc", "occlusion", "fg", "proxy_valid")
 _LUMA = (0.299, 0.587, 0.114)  # the weights cv2's RGB2GRAY uses
 # ImageNet's RGB principal components (AlexNet's lighting noise): eigenvalues, eigenvectors as columns.
 _PCA_EIGVAL = np.asarray([0.2175, 0.0188, 0.0045], np.float32)
@@ -247,8 +247,9 @@ def _to_tensors(sample: Mapping, left: np.ndarray, right: np.ndarray) -> dict:
         "left_img": _chw(sample["left"], _UNIT, _NO_OFFSET),
         "right_img": _chw(sample["right"], _UNIT, _NO_OFFSET),
     }
-    if "disparity" in sample:
-        out["disparity"] = _map_tensor(sample["disparity"], np.float32)
+    for key in ("disparity", "proxy"):  # proxy: a classical matcher's labels, never ground truth
+        if key in sample:
+            out[key] = _map_tensor(sample[key], np.float32)
     for key in _MASK_KEYS:
         if key in sample:
             out[key] = _map_tensor(sample[key], bool)
@@ -261,7 +262,8 @@ class TrainTransform:
     Output: ``left``/``right`` float32 (3, h, w) jittered + normalised (network input);
     ``left_img``/``right_img`` float32 (3, h, w) in [0, 1], cropped but not jittered (photometric loss);
     ``disparity`` float32 (1, h, w) and ``valid`` bool (1, h, w) when present; ``valid_noc``,
-    ``occlusion``, ``fg`` bool (1, h, w) when present; ``id`` str. RNG draws: crop y, x, then three
+    ``occlusion``, ``fg`` bool (1, h, w) when present; ``proxy`` float32 / ``proxy_valid`` bool (1, h, w) when
+    present (sparse labels of a classical matcher, stages.proxies); ``id`` str. RNG draws: crop y, x, then three
     jitter factors for the left view, then three for the right view.
     """
 

@@ -1,6 +1,7 @@
-# Unsupervised adaptation: the same Scene Flow network, then 200 photometric pre-training iterations on synthetic
-# KITTI's training images (its ground truth is never read: the pairs kind of a user's own footage works the same
-# way), batch 1, then scored on the validation pairs. Compare with esnet_m_sf_k0.yaml (schedule SF+K*).
+# Unsupervised adaptation: the same Scene Flow network, then 200 `pretrain` iterations on synthetic KITTI's training
+# images (photometric loss plus StereoSGBM's confident matches, the adaptation defaults; its ground truth is never
+# read: the pairs kind of a user's own footage works the same way), batch 1, then scored on the validation pairs.
+# Compare with esnet_m_sf_k0.yaml (schedule SF+K*).
 extends: ../base.yaml
 name: study_esnet_m_sf_kstar
 model: {arch: esnet_m}
