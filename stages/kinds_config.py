@@ -211,8 +211,8 @@ class PretrainConfig(_Optimisation):
     lr: Annotated[float, Field(gt=0, le=1)] = 1e-4
     lr_rule: LRRule = LRRule()
     loss: UnsupervisedLoss = UnsupervisedLoss()
-    # Ours: weight of a smooth L1 between pr0 and StereoSGBM's confident matches on the same (unlabeled) images
-    # (`proxy_sgbm` its parameters); 0 = photometric only (the paper's). Never reads ground truth.
+    # Ours: weight of a multi-scale smooth L1 (stages.kinds.PROXY_WEIGHTS) towards StereoSGBM's confident matches on
+    # the same unlabeled images (`proxy_sgbm` its parameters); 0 = photometric only (the paper's). No ground truth.
     proxy_loss: Annotated[float, Field(ge=0)] = 0.0
     proxy_sgbm: SGBMConfig = SGBMConfig()
 

@@ -263,8 +263,8 @@ class TrainTransform:
     ``left_img``/``right_img`` float32 (3, h, w) in [0, 1], cropped but not jittered (photometric loss);
     ``disparity`` float32 (1, h, w) and ``valid`` bool (1, h, w) when present; ``valid_noc``,
     ``occlusion``, ``fg`` bool (1, h, w) when present; ``proxy`` float32 / ``proxy_valid`` bool (1, h, w) when
-    present (sparse labels of a classical matcher, stages.proxies); ``id`` str. RNG draws: crop y, x, then three
-    jitter factors for the left view, then three for the right view.
+    present (sparse labels of a classical matcher, stages.batches.WithProxies); ``id`` str. RNG draws: crop y,
+    x, then three jitter factors for the left view, then three for the right view.
     """
 
     def __init__(
