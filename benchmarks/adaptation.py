@@ -1,6 +1,7 @@
 """Unsupervised adaptation to a target domain: a trained checkpoint, `pretrain` on the target's unlabeled pairs
 (photometric loss; the ground truth is never read by the stage), then the target EPE before and after, per LR
-and seed. The target's ground truth only scores.
+and seed, beside StereoSGBM's on the same pairs (the product's defaults, holes filled). The target's ground truth
+only scores.
 
     python benchmarks/adaptation.py --checkpoint sf.pt --target kitti2015=/tmp/k:all \
         --iterations 200 --crop 256 512 --batch 1 --lr 1e-4 --lr 2e-5 --seed 0 --seed 1 \
@@ -30,7 +31,8 @@ from esnet.data import build_dataset  # noqa: E402
 from esnet.models import load_model, read_checkpoint  # noqa: E402
 from stages import get_kind  # noqa: E402
 from stages.config import ModelConfig  # noqa: E402
-from stages.evaluation import validate  # noqa: E402
+from stages.evaluation import score as score_results  # noqa: E402
+from stages.evaluation import sgbm_predictions, validate  # noqa: E402
 from stages.local import LocalContext  # noqa: E402
 
 KEYS = ("epe", "d1_all", "bad2")
@@ -60,7 +62,8 @@ def main() -> None:
     ckpt = read_checkpoint(args.checkpoint)
     model_cfg = ModelConfig(arch=ckpt["arch"], width=ckpt["width"], max_disp=ckpt["max_disp"])
     before = score(args.checkpoint, target)
-    print(json.dumps({"before": before}), flush=True)
+    sgbm = {k: round(v, 3) for k, v in score_results(sgbm_predictions(target)).items() if k in KEYS}
+    print(json.dumps({"before": before, "sgbm": sgbm}), flush=True)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for variant, lr, seed in itertools.product(args.variant or [""], args.lr or [None], args.seed or [0]):
@@ -86,7 +89,7 @@ def main() -> None:
             print(json.dumps(row), flush=True)
             rows.append(row)
     if args.json:
-        args.json.write_text(json.dumps({"machine": machine(), "before": before, "runs": rows}, indent=2))
+        args.json.write_text(json.dumps({"machine": machine(), "before": before, "sgbm": sgbm, "runs": rows}, indent=2))
 
 
 if __name__ == "__main__":

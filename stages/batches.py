@@ -14,7 +14,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, Sampler, default_collate
 
 from esnet.classical import SGBMParams, sgbm_matches
-from esnet.data import DataError
+from esnet.data import GROUND_TRUTH_KEYS, DataError
 
 
 def derive_seed(*parts: int) -> int:
@@ -64,8 +64,6 @@ class WithProxies(Dataset):
     stage fed through this cannot read it. Kept samples (Augmented's cache) keep their labels: SGBM runs once per
     pair while the cache has room."""
 
-    _GROUND_TRUTH = ("disparity", "valid", "valid_noc", "occlusion", "fg")
-
     def __init__(self, raw: Dataset, params: SGBMParams) -> None:
         self.raw, self.params = raw, params
 
@@ -73,7 +71,7 @@ class WithProxies(Dataset):
         return len(self.raw)
 
     def __getitem__(self, index: int) -> dict:
-        sample = {k: v for k, v in self.raw[index].items() if k not in self._GROUND_TRUTH}
+        sample = {k: v for k, v in self.raw[index].items() if k not in GROUND_TRUTH_KEYS}
         sample["proxy"], sample["proxy_valid"] = sgbm_matches(sample["left"], sample["right"], self.params)
         return sample
 

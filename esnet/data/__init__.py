@@ -15,6 +15,7 @@ _EXPORTS: dict[str, str] = {
     "DataError": "io",
     "DrivingStereo": "datasets",
     "EvalTransform": "transforms",
+    "GROUND_TRUTH_KEYS": "datasets",
     "Middlebury2014": "datasets",
     "Pairs": "datasets",
     "SceneFlow": "datasets",

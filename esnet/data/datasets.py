@@ -35,6 +35,7 @@ from esnet.data.kinds import DATASET_KINDS, SPLITS
 __all__ = [
     "DATASET_KINDS",
     "DrivingStereo",
+    "GROUND_TRUTH_KEYS",
     "KITTI2015",
     "KITTI2015_VAL_INDICES",
     "Middlebury2014",
@@ -49,6 +50,8 @@ KITTI2015_VAL_INDICES = (1, 6, 26, 38, 43, 49, 67, 81, 89, 109, 122, 129, 132, 1
 
 _IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 _MASK_KEYS = ("valid_noc", "occlusion", "fg")
+# Every key of a raw sample that comes from ground truth: what an unsupervised stage must never see.
+GROUND_TRUTH_KEYS = ("disparity", "valid", *_MASK_KEYS)
 
 
 @dataclass
