@@ -81,7 +81,13 @@ def compare_table(pipelines, workspace, metrics, fmt: str, baseline: str | None 
             entry = {"schedule": r["schedule"], "pipeline": r["pipeline"], "model": r["model"], "seeds": r["seeds"]}
             for k in [*names, "compute_s", "saved_by_reuse_s"]:
                 mean, std = _mean_std(r["values"].get(k, []))
-                entry[k] = {"mean": mean, "std": std, "n": len(r["values"].get(k, []))}
+                seeds = r["by_seed"].get(k, {})  # each seed's value, for a user's own statistics
+                entry[k] = {
+                    "mean": mean,
+                    "std": std,
+                    "n": len(seeds),
+                    "by_seed": {str(s): seeds[s] for s in sorted(seeds)},
+                }
             if delta:
                 diffs = paired_differences(r, base, names[0])
                 mean, std = _mean_std(diffs)

@@ -223,6 +223,11 @@ def test_compare_baseline_pairs_the_seeds(tmp_path):
     assert delta["smoke_sf_ds_k"]["n"] == 2 and delta["smoke_sf_ds_k"]["mean"] == pytest.approx(-0.75)
     assert delta["smoke_sf_ds_k"]["std"] == pytest.approx(0.3535534, rel=1e-6)  # stdev of (-1.0, -0.5)
     assert delta["smoke_sf_k"]["mean"] == 0.0
+    by_seed = {d["pipeline"]: d["eval/epe"]["by_seed"] for d in data}
+    assert by_seed == {
+        "smoke_sf_k": {"0": 10.0, "1": 14.0, "2": 12.0},
+        "smoke_sf_ds_k": {"0": 9.0, "1": 13.5, "3": 1.0},
+    }
     table = CliRunner().invoke(main, [*args, "--baseline", "smoke_sf_k"]).output
     assert "Δ eval/epe vs smoke_sf_k" in table and "baseline" in table and "-0.750 ± 0.354" in table
     # 6 runs at 10 s each; 3 of them saved 2.5 s each: 7.5 / (60 + 7.5) = 11 %
