@@ -61,18 +61,29 @@ class Augmented(Dataset):
 class WithProxies(Dataset):
     """`raw`'s pairs with StereoSGBM's confident matches on their images as sparse labels (`proxy`, float32 px,
     `proxy_valid`, bool; both (H, W)), for `pretrain`'s `proxy_loss`. Any ground truth is dropped first, so a
-    stage fed through this cannot read it. Kept samples (Augmented's cache) keep their labels: SGBM runs once per
-    pair while the cache has room."""
+    stage fed through this cannot read it.
 
-    def __init__(self, raw: Dataset, params: SGBMParams) -> None:
+    SGBM runs once per pair: its labels are kept, first come first kept, up to `keep_mb` MiB (each process keeps
+    its own, so a loader worker reuses them for the rest of its round, where Augmented's sample cache is off).
+    """
+
+    def __init__(self, raw: Dataset, params: SGBMParams, keep_mb: float = 256) -> None:
         self.raw, self.params = raw, params
+        self._labels: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._room = int(keep_mb * 2**20)
 
     def __len__(self) -> int:
         return len(self.raw)
 
     def __getitem__(self, index: int) -> dict:
         sample = {k: v for k, v in self.raw[index].items() if k not in GROUND_TRUTH_KEYS}
-        sample["proxy"], sample["proxy_valid"] = sgbm_matches(sample["left"], sample["right"], self.params)
+        labels = self._labels.get(index)
+        if labels is None:
+            labels = sgbm_matches(sample["left"], sample["right"], self.params)
+            size = labels[0].nbytes + labels[1].nbytes
+            if size <= self._room:
+                self._labels[index], self._room = labels, self._room - size
+        sample["proxy"], sample["proxy_valid"] = labels
         return sample
 
 

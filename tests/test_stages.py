@@ -291,6 +291,24 @@ def test_proxy_labels_come_from_the_images_alone_and_pretrain_learns_them(tmp_pa
     assert len(curve) == 40 and np.mean(curve[-5:]) < 0.75 * np.mean(curve[:5])  # 0.66 on the reference machine
 
 
+def test_proxy_labels_are_computed_once_per_pair_within_their_budget(monkeypatch, sf_root):
+    import stages.batches as batches
+    from esnet.classical import SGBMParams
+
+    calls = []
+    real = batches.sgbm_matches
+    monkeypatch.setattr(batches, "sgbm_matches", lambda *a, **k: calls.append(1) or real(*a, **k))
+    raw, params = SceneFlow(sf_root, split="train"), SGBMParams(num_disparities=64)
+    kept = batches.WithProxies(raw, params)
+    first, again = kept[2], kept[2]
+    assert len(calls) == 1  # a loader worker reuses them epoch after epoch
+    np.testing.assert_array_equal(first["proxy"], again["proxy"])
+    none_kept = batches.WithProxies(raw, params, keep_mb=0)
+    none_kept[2], none_kept[2]
+    assert len(calls) == 3
+    np.testing.assert_array_equal(none_kept[2]["proxy_valid"], first["proxy_valid"])
+
+
 def test_pretrain_keys_hold_the_proxy_only_when_it_is_on():
     base = {"data": "k:train", "iterations": 10}
     off = get_kind("pretrain").Config.model_validate(base).key_fields()
