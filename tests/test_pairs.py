@@ -42,9 +42,10 @@ def texture(seed: int, channels: int = 3) -> np.ndarray:
 
 
 def put_pair(root: Path, name: str, seed: int, left_ext: str = ".png", right_ext: str = ".png") -> None:
-    """A left image and its right view shifted 8 px (BGR or gray, as cv2 writes them)."""
+    """A left image and its right view, where every pixel sits 8 px further left (disparity 8, what `folder`'s
+    disparity files say; BGR or gray, as cv2 writes them)."""
     t = texture(seed)
-    for side, ext, img in (("left", left_ext, t[:, 8 : 8 + W]), ("right", right_ext, t[:, :W])):
+    for side, ext, img in (("left", left_ext, t[:, :W]), ("right", right_ext, t[:, 8 : 8 + W])):
         (root / side).mkdir(parents=True, exist_ok=True)
         assert cv2.imwrite(str(root / side / (name + ext)), img)
 
@@ -96,7 +97,7 @@ def test_pairs_are_matched_by_name_across_png_and_jpg_and_sorted(tmp_path):
     assert not ds.has_ground_truth and ds.keys == {"id", "left", "right"}
     s = ds[0]
     assert s["id"] == "a" and s["left"].dtype == np.uint8 and s["left"].shape == (H, W, 3)
-    bgr = texture(0)[:, 8 : 8 + W]
+    bgr = texture(0)[:, :W]
     np.testing.assert_array_equal(s["left"], bgr[:, :, ::-1])  # RGB, as every kind returns
     assert build_dataset("pairs", root, "all").identity() == ds.identity()
     with pytest.raises(ValueError, match="one split, 'all'"):
@@ -324,3 +325,28 @@ def test_the_orchestrator_knows_every_dataset_kind_of_esnet():
 
     assert spec.DATASET_KINDS == DATASET_KINDS and set(spec.SCHEDULE_TAGS) == set(DATASET_KINDS)
     assert tuple(check.params[0].type.choices) == DATASET_KINDS
+
+
+@pytest.mark.slow
+def test_the_real_pairs_pipeline_scores_zero_shot_sgbm_and_adapted_side_by_side(tmp_path, store, one_thread):
+    """pipelines/bench/real_pairs.yaml, shrunk by --set, on a folder with ground truth: the comparison its comment
+    gives is one row with the network before and after adaptation and SGBM, each scored on the same pairs."""
+    truth = folder(tmp_path, disparity="pfm")
+    ws = tmp_path / "ws"
+    ws.mkdir()
+    shutil.copy(store, ws / "mlflow.db")
+    small = ["model.width=0.0625", "runtime.progress=false", "datasets.sf.synthetic.pairs=8",
+             "datasets.sf.synthetic.test_pairs=2", "datasets.sf.synthetic.size=[256,128]",
+             "stages.sf.iterations_per_round=2", "stages.sf.bn_recalibrate=1", "stages.real_pre.iterations=2",
+             "stages.real_pre.crop=[64,128]", "stages.real_sgbm.sgbm.num_disparities=16"]  # fmt: skip
+    pipeline = Path(__file__).resolve().parents[1] / "pipelines" / "bench" / "real_pairs.yaml"
+    sets = [a for s in small for a in ("--set", s)]
+    run = invoke("run", pipeline, "--workspace", ws, *sets, env={"PAIRS_ROOT": str(truth)})
+    assert run.exit_code == 0, run.output
+    names = [f"{stage}/{m}" for stage in ("real_zero", "real_adapted", "real_sgbm") for m in ("epe", "bad2")]
+    args = ["compare", pipeline, "--workspace", ws, "--format", "json"]
+    [row] = json.loads(invoke(*args, *[a for n in names for a in ("--metric", n)]).output)
+    assert all(row[n]["n"] == 1 for n in names), row
+    assert row["real_sgbm/epe"]["mean"] < 2.0  # an 8-px shift of a random texture: SGBM finds it
+    record = json.loads((ws / "pipelines" / "real_pairs" / "seed-0.json").read_text())
+    assert record["stages"]["real_zero"]["metrics"]["count"] == 4  # every pair of the folder, scored
