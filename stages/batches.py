@@ -6,7 +6,7 @@ sees, whatever the worker count. Under DDP each rank takes its share of every gl
 from __future__ import annotations
 
 import signal
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,6 +23,24 @@ def derive_seed(*parts: int) -> int:
     return (lo | hi << 32) >> 1
 
 
+class FirstKept(dict):
+    """index -> value (a dict or tuple of numpy arrays), first come first kept, until the arrays fill `mb` MiB."""
+
+    def __init__(self, mb: float) -> None:
+        super().__init__()
+        self.room = int(mb * 2**20)
+
+    def get_or_make(self, index: int, make: Callable[[], dict | tuple]):
+        value = self.get(index)
+        if value is None:
+            value = make()
+            arrays = value.values() if isinstance(value, dict) else value
+            size = sum(v.nbytes for v in arrays if isinstance(v, np.ndarray))
+            if size <= self.room:
+                self[index], self.room = value, self.room - size
+        return value
+
+
 class Augmented(Dataset):
     """Raw dataset + transform, indexed by (sample index, augmentation seed).
 
@@ -33,20 +51,13 @@ class Augmented(Dataset):
 
     def __init__(self, raw: Dataset, transform, on_bad_sample: str = "error", cache_mb: float = 0) -> None:
         self.raw, self.transform, self.on_bad_sample = raw, transform, on_bad_sample
-        self._kept: dict[int, dict] = {}
-        self._room = int(cache_mb * 2**20)
+        self._kept = FirstKept(cache_mb)
 
     def __len__(self) -> int:
         return len(self.raw)
 
     def _sample(self, index: int) -> dict:
-        sample = self._kept.get(index)
-        if sample is None:
-            sample = self.raw[index]
-            size = sum(v.nbytes for v in sample.values() if isinstance(v, np.ndarray))
-            if size <= self._room:
-                self._kept[index], self._room = sample, self._room - size
-        return sample
+        return self._kept.get_or_make(index, lambda: self.raw[index])
 
     def __getitem__(self, key: tuple[int, int]) -> dict:
         index, seed = key
@@ -69,21 +80,16 @@ class WithProxies(Dataset):
 
     def __init__(self, raw: Dataset, params: SGBMParams, keep_mb: float = 256) -> None:
         self.raw, self.params = raw, params
-        self._labels: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        self._room = int(keep_mb * 2**20)
+        self._labels = FirstKept(keep_mb)
 
     def __len__(self) -> int:
         return len(self.raw)
 
     def __getitem__(self, index: int) -> dict:
         sample = {k: v for k, v in self.raw[index].items() if k not in GROUND_TRUTH_KEYS}
-        labels = self._labels.get(index)
-        if labels is None:
-            labels = sgbm_matches(sample["left"], sample["right"], self.params)
-            size = labels[0].nbytes + labels[1].nbytes
-            if size <= self._room:
-                self._labels[index], self._room = labels, self._room - size
-        sample["proxy"], sample["proxy_valid"] = labels
+        sample["proxy"], sample["proxy_valid"] = self._labels.get_or_make(
+            index, lambda: sgbm_matches(sample["left"], sample["right"], self.params)
+        )
         return sample
 
 
