@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine  # noqa: E402
 
 from esnet.allocator import retain_freed_memory  # noqa: E402
-from esnet.data import SceneFlow, TrainTransform  # noqa: E402
+from esnet.data import SceneFlow, TrainTransform, build_dataset  # noqa: E402
 from esnet.data.synthetic import generate  # noqa: E402
 from esnet.losses import mask_loss, supervised_loss  # noqa: E402
 from esnet.models import build_model, save_model  # noqa: E402
@@ -61,6 +61,8 @@ class Recipe:
     threads: int = 2
     precise_bn: int = 0  # batches of BatchNorm recalibration before each test pass (the stage's bn_recalibrate)
     ema: float = 0.0  # also score an exponential moving average of the weights, this decay per step (0 = none)
+    scale_lo: float = 1.0  # zoom each training pair by a log-uniform factor in [scale_lo, scale_hi] (TrainTransform)
+    scale_hi: float = 1.0
 
 
 WEIGHTS = {
@@ -109,7 +111,7 @@ def train(r: Recipe, train_set, test_set, iterations: int, eval_every: int, seed
         opt = torch.optim.Adam(params, lr=r.lr, amsgrad=True, weight_decay=r.wd)
     else:
         opt = torch.optim.AdamW(params, lr=r.lr, weight_decay=r.wd)
-    tf = TrainTransform((r.crop_h, r.crop_w), r.jitter)
+    tf = TrainTransform((r.crop_h, r.crop_w), r.jitter, scale=(r.scale_lo, r.scale_hi))
     # `rounds`: the paper's four in turn, a quarter of the run each, under one LR schedule (as `preset: quick`)
     phases = ROUND_WEIGHTS if r.weights == "rounds" else list(WEIGHTS[r.weights])
     schedule = Round(weights=phases, iterations=iterations)
@@ -254,6 +256,7 @@ def main() -> None:
     p.add_argument("--variant", action="append", default=None)
     p.add_argument("--train-root", type=Path, help="train on this Scene Flow layout instead of a generated world")
     p.add_argument("--test-root", type=Path, action="append", help="score on these too (repeatable)")
+    p.add_argument("--test", action="append", metavar="KIND=ROOT:SPLIT", help="and on these datasets of any kind")
     p.add_argument("--json", type=Path)
     p.add_argument("--save", type=Path, help="a folder for each variant's final weights (load_model files)")
     p.add_argument("--pictures", type=Path, help="a folder for prediction pictures of each variant")
@@ -269,6 +272,10 @@ def main() -> None:
     train_set = InMemory(SceneFlow(root, split="train"))
     test_set = InMemory(SceneFlow(root, split="test"))
     extra = {str(t): InMemory(SceneFlow(t, split="test")) for t in args.test_root or []}
+    for text in args.test or []:
+        kind, _, rest = text.partition("=")
+        where, _, split = rest.rpartition(":") if ":" in rest else (rest, "", "")
+        extra[text] = InMemory(build_dataset(kind, where, split or None))
     results = []
     for text in args.variant or ["base"]:
         for seed in args.seed or [0]:

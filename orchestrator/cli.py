@@ -20,6 +20,7 @@ from orchestrator import __version__
 from orchestrator.records import StageState
 
 from .console import table
+from .options import device_option, scale_option
 from .spec import load_pipelines
 
 EXIT_FAILED, EXIT_BAD_INPUT, EXIT_BUSY, EXIT_STOPPED = 1, 2, 3, 130
@@ -91,10 +92,6 @@ nnodes_option = click.option(
 rdzv_option = click.option(
     "--rdzv-endpoint", metavar="HOST:PORT", default=None,
     help="With --nnodes: where the machines' torchrun meet (c10d; a port free on HOST).",
-)  # fmt: skip
-device_option = click.option(
-    "--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True,
-    help="Where the network runs (auto: CUDA when available, else the CPU).",
 )  # fmt: skip
 
 
@@ -314,11 +311,13 @@ def compare(pipelines, workspace, metrics, fmt, baseline):
 @click.option("--visualize", type=click.Path(file_okay=False, path_type=Path),
               help="One PNG per pair: prediction, truth, error; esnet_m's learned vs true occlusion.")  # fmt: skip
 @click.option("--max-pairs", type=click.IntRange(1), default=None)
+@scale_option("1")
 @device_option
 @handles_errors
 def evaluate(
-    checkpoint, method, data, protocol, json_out, save_predictions, prediction_format, visualize, max_pairs, device
-):
+    checkpoint, method, data, protocol, json_out, save_predictions, prediction_format, visualize, max_pairs, scale,
+    device,
+):  # fmt: skip
     """Score a checkpoint (or, with --method sgbm, OpenCV's StereoSGBM) on a dataset with the KITTI devkit metrics
     (pooled over pairs), or with --protocol authors as the authors' code scores it."""
     from .evaluate import evaluate_checkpoint
@@ -330,7 +329,7 @@ def evaluate(
     if method == "network":
         _check_device(device)
     report = evaluate_checkpoint(
-        checkpoint, data, save_predictions, max_pairs, visualize, method, protocol, device, prediction_format
+        checkpoint, data, save_predictions, max_pairs, visualize, method, protocol, device, prediction_format, scale
     )
     for k, v in report["metrics"].items():
         click.echo(f"{k:>24}  {v:.4f}")
@@ -344,15 +343,16 @@ def evaluate(
 @click.argument("right", type=click.Path(dir_okay=False, path_type=Path))
 @click.option("--out", required=True, type=click.Path(dir_okay=False, path_type=Path),
               help=".pfm (float32) or .png (uint16, disparity x 256, KITTI's encoding).")  # fmt: skip
+@scale_option("auto")
 @device_option
 @handles_errors
-def predict(checkpoint, left, right, out, device):
+def predict(checkpoint, left, right, out, scale, device):
     """Predict the disparity of one stereo pair (any size)."""
     from .evaluate import predict_pair
 
     _check_device(device)
-    d = predict_pair(checkpoint, left, right, out, device)
-    click.echo(f"{out}: {d.shape[1]}x{d.shape[0]}, disparity {d.min():.2f}..{d.max():.2f} px")
+    d, factor = predict_pair(checkpoint, left, right, out, device, scale)
+    click.echo(f"{out}: {d.shape[1]}x{d.shape[0]}, disparity {d.min():.2f}..{d.max():.2f} px (scale {factor:.3g})")
 
 
 @main.command(name="export")

@@ -11,7 +11,7 @@ from esnet.allocator import retain_freed_memory
 from esnet.data import DataError, build_dataset, normalize, read_image, write_disparity_png, write_pfm
 from esnet.data.kinds import DATASET_KINDS
 from esnet.metrics import DisparityMetrics
-from esnet.models import load_model, predict
+from esnet.models import auto_scale, load_model, predict
 from esnet.progress import Progress
 from esnet.protocols import AUTHORS_KINDS, AuthorsMetrics
 from stages.evaluation import predictions, score, sgbm_predictions, visualize_pair
@@ -72,13 +72,17 @@ def evaluate_checkpoint(
     protocol: str = "devkit",
     device: str = "cpu",
     prediction_format: str = "pfm",
+    scale: float | str = 1.0,
 ) -> dict:
     """Devkit metrics of `checkpoint` on `data`, or (method `sgbm`, no checkpoint) of OpenCV's StereoSGBM with
     esnet.classical's reference parameters; `protocol: authors` scores as the authors' code does (per pair: the
     pair as a batch of one). The network runs on `device` (`auto`, `cpu`, `cuda`); `--save-predictions` files
-    are `prediction_format` (`pfm`, or `kitti`: the submission layout `disp_0/NNNNNN_10.png`)."""
+    are `prediction_format` (`pfm`, or `kitti`: the submission layout `disp_0/NNNNNN_10.png`). `scale`: the views'
+    resize factor for the network, or "auto" (esnet.models.predict); the scores are at the pairs' own size."""
     if prediction_format not in PREDICTION_FORMATS:
         raise ValueError(f"--format {prediction_format!r}: expected one of {', '.join(PREDICTION_FORMATS)}")
+    if scale != 1.0 and (method == "sgbm" or protocol == "authors"):
+        raise DataError("--scale applies to a network under the devkit protocol only (remove it)")
     dev = resolve_device(device)
     kind, root, split = parse_data(data)
     if protocol == "authors" and kind not in AUTHORS_KINDS:
@@ -88,7 +92,10 @@ def evaluate_checkpoint(
         produced = sgbm_predictions(dataset, None, max_pairs)
     else:
         retain_freed_memory()
-        produced = predictions(load_model(checkpoint, map_location=dev), dataset, dev, max_pairs, protocol)
+        model = load_model(checkpoint, map_location=dev)
+        if scale == "auto" and model.reference_disparity is None:
+            raise DataError(f"{checkpoint}: records no training disparity range for --scale auto; give a factor")
+        produced = predictions(model, dataset, dev, max_pairs, protocol, scale)
     pairs, results = [], []
     total = len(dataset) if max_pairs is None else min(max_pairs, len(dataset))
     with Progress(total, f"evaluating {kind}", unit="pair") as bar:
@@ -97,7 +104,7 @@ def evaluate_checkpoint(
             results.append(r)
             if visualize is not None:
                 visualize_pair(r, visualize, i)
-            entry = {"id": r.sample["id"]}
+            entry = {"id": r.sample["id"]} if scale == 1.0 else {"id": r.sample["id"], "scale": r.scale}
             if "disparity" in r.sample and protocol == "authors":
                 a = AuthorsMetrics(1)
                 a.update(r.disparity, r.sample["disparity"], r.sample["valid"])
@@ -115,19 +122,26 @@ def evaluate_checkpoint(
     return report if protocol == "devkit" else {**report, "protocol": protocol}
 
 
-def predict_pair(checkpoint: Path, left: Path, right: Path, out: Path, device: str = "cpu") -> np.ndarray:
+def predict_pair(
+    checkpoint: Path, left: Path, right: Path, out: Path, device: str = "cpu", scale: float | str = "auto"
+) -> tuple[np.ndarray, float]:
+    """The disparity of one pair, written to `out`, and the resize factor used. `scale` "auto" falls back to the
+    native size for a checkpoint that records no training disparity range."""
     dev = resolve_device(device)
     retain_freed_memory()
     model = load_model(checkpoint, map_location=dev)
     lt, rt = (torch.from_numpy(normalize(read_image(p))).permute(2, 0, 1)[None] for p in (left, right))
     if lt.shape != rt.shape:
         raise DataError(f"{left} is {tuple(lt.shape[-2:])} but {right} is {tuple(rt.shape[-2:])}: sizes must match")
-    d = predict(model, lt.float().to(dev), rt.float().to(dev)).disparity[0, 0].float().cpu().numpy()
+    lt, rt = lt.float().to(dev), rt.float().to(dev)
+    if scale == "auto":
+        scale = 1.0 if model.reference_disparity is None else auto_scale(model, lt, rt)
+    d = predict(model, lt, rt, scale).disparity[0, 0].float().cpu().numpy()
     if out.suffix.lower() == ".png":
         write_disparity_png(out, d)
     else:
         write_pfm(out, d.astype(np.float32))
-    return d
+    return d, scale
 
 
 def check_dataset(

@@ -14,7 +14,7 @@ from torch import nn
 
 from esnet.data import EvalTransform, normalize, write_image
 from esnet.metrics import DisparityMetrics, occlusion_mask_quality
-from esnet.models import predict
+from esnet.models import auto_scale, predict
 from esnet.protocols import AUTHORS_BATCH, AuthorsMetrics, authors_geometry
 from esnet.visualize import colorize_disparity, error_map, gray, panel
 
@@ -26,6 +26,7 @@ class PairResult:
     sample: dict
     disparity: np.ndarray
     visibility: np.ndarray | None
+    scale: float = 1.0  # the factor the views were resized by for the network
 
 
 PROTOCOLS = ("devkit", "authors")
@@ -36,11 +37,19 @@ _BLACK = normalize(np.zeros((1, 1, 3), np.uint8))[0, 0].tolist()
 
 
 def predictions(
-    model: nn.Module, dataset, device: torch.device, max_pairs: int | None = None, protocol: str = "devkit"
+    model: nn.Module,
+    dataset,
+    device: torch.device,
+    max_pairs: int | None = None,
+    protocol: str = "devkit",
+    scale: float | str = 1.0,
 ) -> Iterator[PairResult]:
-    """Predict every pair (the first `max_pairs`) at full size, one at a time. `protocol: authors` brings the views
-    to the network size and the prediction (and ESNet-M's visibility) back as the authors' code does
+    """Predict every pair (the first `max_pairs`), one at a time, at full size or resized by `scale` (a factor, or
+    "auto" per pair: esnet.models.predict), always scored at the pair's own size. `protocol: authors` brings the
+    views to the network size and the prediction (and ESNet-M's visibility) back as the authors' code does
     (esnet.protocols: resize for Scene Flow / DrivingStereo, black top/left padding for KITTI)."""
+    if protocol == "authors" and scale != 1.0:
+        raise ValueError("the authors' protocol fixes the network's input size: use scale 1 with it")
     transform = EvalTransform()
     n = len(dataset) if max_pairs is None else min(max_pairs, len(dataset))
     for i in range(n):
@@ -53,10 +62,11 @@ def predictions(
             disparity = geo.disparity_back(pred.disparity.float())
             vis = None if pred.visibility is None else geo.mask_back(pred.visibility.float())
         else:
-            pred = predict(model, left, right)
+            factor = auto_scale(model, left, right) if scale == "auto" else scale
+            pred = predict(model, left, right, factor)
             disparity, vis = pred.disparity, pred.visibility
         vis = None if vis is None else vis[0, 0].float().cpu().numpy()
-        yield PairResult(raw, disparity[0, 0].float().cpu().numpy(), vis)
+        yield PairResult(raw, disparity[0, 0].float().cpu().numpy(), vis, 1.0 if protocol == "authors" else factor)
 
 
 def sgbm_predictions(dataset, params=None, max_pairs: int | None = None) -> Iterator[PairResult]:

@@ -143,8 +143,9 @@ class Evaluate(_Kind):
             results = sgbm_predictions(dataset, cfg.sgbm.params(), cfg.max_pairs)
         else:
             device = set_up(cfg.runtime, ctx.seed)
-            results = predictions(_model_for(ctx, device), dataset, device, cfg.max_pairs, cfg.protocol)
+            results = predictions(_model_for(ctx, device), dataset, device, cfg.max_pairs, cfg.protocol, cfg.scale)
         folder = ctx.work_dir / "visualizations"
+        factors: list[float] = []
         artifacts: list[Path] = []
 
         def with_pictures(results):
@@ -158,9 +159,12 @@ class Evaluate(_Kind):
                     if i < cfg.visualize and ctx.rank == 0:
                         artifacts.append(visualize_pair(r, folder, i))
                     bar.update()
+                    factors.append(r.scale)
                     yield r
 
         metrics = score(with_pictures(results), protocol=cfg.protocol, kind=dataset.name)
+        if cfg.scale == "auto":  # the factors it chose, per pair on average
+            metrics["auto_scale_mean"] = sum(factors) / max(1, len(factors))
         ctx.log_metrics({f"eval/{k}": v for k, v in metrics.items()}, 0)
         return StageResult(None, metrics, time.perf_counter() - started, artifacts)
 

@@ -35,6 +35,10 @@ class _Optimisation(_DataFields):
     # on its own. `symmetric`: factors in [1 - jitter, 1 + jitter], fixed order, clipped, no lighting (ours).
     # `jitter: 0` turns colour augmentation off altogether.
     jitter: Annotated[float, Field(ge=0, le=1)] = 0.4
+    # Ours: zoom each training pair by a log-uniform factor in [lo, hi] before the crop, disparities scaled with it
+    # (esnet.data.random_scaled_crop), so the network sees disparities beyond its dataset's range. Unset: no zoom,
+    # and the stage's key is what it was before the field existed.
+    scale: tuple[Annotated[float, Field(gt=0, le=8)], Annotated[float, Field(gt=0, le=8)]] | None = None
     jitter_style: Literal["authors", "symmetric"] = "authors"
     lighting: Annotated[float, Field(ge=0, le=1)] = 0.1
     # The authors' loaders keep an epoch's last partial batch (DataLoader's default).
@@ -75,6 +79,13 @@ class _Optimisation(_DataFields):
             raise ValueError("`select: best_val` needs a `val:` dataset to choose by (or `select: final`)")
         return self
 
+    @field_validator("scale")
+    @classmethod
+    def _scale_range(cls, scale):
+        if scale is not None and scale[0] > scale[1]:
+            raise ValueError(f"scale {list(scale)} must be [low, high] with low <= high, e.g. [0.8, 1.6]")
+        return scale
+
     @field_validator("crop")
     @classmethod
     def _crop_multiple(cls, crop: tuple[int, int]) -> tuple[int, int]:
@@ -84,8 +95,9 @@ class _Optimisation(_DataFields):
 
     def key_fields(self) -> dict:
         out = super().key_fields()
-        if self.stop_at is None:  # the keys of whole stages stay what they were before `stop_at`
-            del out["stop_at"]
+        for name in ("stop_at", "scale"):  # unset, the keys stay what they were before these fields existed
+            if getattr(self, name) is None:
+                del out[name]
         return out
 
     def total_iterations(self) -> int | None:
@@ -260,11 +272,17 @@ class EvaluateConfig(_DataFields):
     # (disparity x width ratio), KITTI padded with black at the top/left, D1 >= 3 px and >= 5 %, values averaged
     # per batch (4 pairs; 8 on KITTI). For sceneflow, drivingstereo and kitti2015 data only.
     protocol: Literal["devkit", "authors"] = "devkit"
+    # The network sees the views resized by this factor, its prediction is brought back to the pair's size (and
+    # scored there). `auto`, per pair: the factor that brings the pair's disparities to the training range the
+    # checkpoint records (esnet.models.auto_scale), for a camera unlike the training one's.
+    scale: Annotated[float, Field(gt=0, le=4)] | Literal["auto"] = 1.0
 
     @model_validator(mode="after")
     def _sgbm_only_for_sgbm(self) -> EvaluateConfig:
         if self.method != "sgbm" and "sgbm" in self.model_fields_set:
             raise ValueError("`sgbm` parameters apply to `method: sgbm` only (add it, or remove `sgbm:`)")
+        if self.scale != 1.0 and (self.method == "sgbm" or self.protocol == "authors"):
+            raise ValueError("`scale` applies to a network under the devkit protocol only (remove it)")
         return self
 
     @property
@@ -277,6 +295,8 @@ class EvaluateConfig(_DataFields):
             del out["method"], out["sgbm"]
         if self.protocol == "devkit":  # and those of devkit evaluations what they were before `protocol`
             del out["protocol"]
+        if self.scale == 1.0:  # and those at the native size what they were before `scale`
+            del out["scale"]
         return out
 
 

@@ -11,11 +11,13 @@ same stage with a later `stop_at`, started from that state, computes bitwise wha
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import nn
 from torch.utils.data import Dataset
@@ -80,6 +82,25 @@ def _load_upstream(model: nn.Module, ctx: StageContext) -> None:
     model.load_state_dict(ckpt["state_dict"])
 
 
+def _reference_disparity(cfg, raw, ctx: StageContext, supervised: bool, pairs: int = 64) -> float | None:
+    """The 95th percentile of the disparities this stage trains on (of up to `pairs` pairs spread over the data,
+    times the zoom's geometric mean), which the checkpoint keeps for `predict(scale="auto")`. A stage that never
+    reads ground truth (pretrain) hands on its upstream network's value."""
+    if not supervised:
+        return read_checkpoint(ctx.upstream).get("reference_disparity") if ctx.upstream is not None else None
+    picks = np.unique(np.linspace(0, len(raw) - 1, min(pairs, len(raw))).round().astype(int))
+    values = []
+    for i in picks:
+        sample = raw[int(i)]
+        d = sample["disparity"][sample["valid"]]
+        values.append(d[np.isfinite(d)])
+    values = np.concatenate(values)
+    if not values.size:
+        return None
+    zoom = 1.0 if cfg.scale is None else math.sqrt(cfg.scale[0] * cfg.scale[1])
+    return round(float(np.percentile(values, 95)) * zoom, 3)
+
+
 def run_training(
     ctx: StageContext,
     rounds: list[Round],
@@ -101,6 +122,7 @@ def run_training(
     device = set_up(rt, ctx.seed)
     amp = resolve_amp(device, cfg.amp)
     model = build_model(ctx.model.arch, ctx.model.width, ctx.model.max_disp)
+    model.reference_disparity = _reference_disparity(cfg, raw, ctx, needs_ground_truth)
     state = ctx.load_checkpoint()
     if state is None and ctx.upstream is not None:
         _load_upstream(model, ctx)
@@ -112,7 +134,7 @@ def run_training(
         net = torch.compile(net)
 
     transform = TrainTransform(cfg.crop, cfg.jitter, _kitti_rule(cfg, raw), style=cfg.jitter_style,
-                               lighting=cfg.lighting, crop_top=cfg.crop_top)  # fmt: skip
+                               lighting=cfg.lighting, crop_top=cfg.crop_top, scale=cfg.scale)  # fmt: skip
     kept = rt.cache_mb if rt.num_workers == 0 else 0
     data = Augmented(raw if labels is None else labels(raw), transform, cfg.on_bad_sample, cache_mb=kept)
     val = ctx.dataset(cfg.val) if cfg.val is not None else None

@@ -2,9 +2,10 @@
 
 import pytest
 import torch
+import torch.nn.functional as F
 from torch import nn
 
-from esnet.models import build_model, predict
+from esnet.models import StereoOutput, auto_scale, build_model, predict
 from esnet.models.blocks import IConv, cat_channels, upsample_to
 from esnet.models.matching import FMM, MaskFMM
 
@@ -211,3 +212,52 @@ def test_channel_norm_equals_vector_norm_and_has_zero_gradient_at_zero(layout):
     (gw,) = torch.autograd.grad(want, ref, grad)
     torch.testing.assert_close(g, gw)
     assert torch.all(g[0, :, 1, 2] == 0)
+
+
+class _Camera(nn.Module):
+    """A stand-in network that sees a plane whose disparity is `fraction` of the image width (a camera's disparity
+    in pixels grows with its resolution) and reports `fraction * W` px, capped at `cap` like a network at the
+    edge of its training range."""
+
+    def __init__(self, fraction: float, reference: float, cap: float = 1e9) -> None:
+        super().__init__()
+        self.fraction, self.cap, self.reference_disparity = fraction, cap, reference
+        self.widths: list[int] = []
+
+    def forward(self, left, right):
+        row = left[0, 0, 0]  # a ramp over the image, constant over predict's replicated padding
+        width = int((row < row.max() - 1e-3).sum()) + 1
+        self.widths.append(width)
+        d = torch.full_like(left[:, :1], min(self.fraction * width, self.cap))
+        return StereoOutput(disparities=[d] * 7)
+
+
+def test_predict_at_a_scale_resizes_the_views_and_brings_the_disparity_back_in_input_pixels():
+    torch.manual_seed(0)
+    model = build_model("esnet", width=0.125).eval()
+    left, right = torch.randn(1, 3, 128, 256), torch.randn(1, 3, 128, 256)
+    half = predict(model, left, right, 0.5).disparity
+    # Reference by hand: the model on views shrunk to 64x128, the answer enlarged and doubled.
+    small = [
+        F.interpolate(x, size=(64, 128), mode="bilinear", align_corners=False, antialias=True) for x in (left, right)
+    ]
+    ref = 2 * F.interpolate(model(*small).disparity, size=(128, 256), mode="bilinear", align_corners=False)
+    assert half.shape == (1, 1, 128, 256) and torch.allclose(half, ref, atol=1e-5)
+    assert torch.equal(predict(model, left, right, 1.0).disparity, predict(model, left, right).disparity)
+    with pytest.raises(ValueError, match="factor in"):
+        predict(model, left, right, 0.0)
+
+
+def test_auto_scale_brings_a_wide_cameras_disparities_to_the_training_range():
+    left = right = torch.arange(512.0).expand(1, 3, 128, 512)
+    wide = _Camera(fraction=1 / 8, reference=32)  # 64 px at 512 wide, trained up to 32: half size
+    assert auto_scale(wide, left, right) == pytest.approx(0.5)
+    # A network that saturates at 40 px underestimates: the factor is refined pass by pass towards the same 0.5.
+    capped = _Camera(fraction=1 / 8, reference=32, cap=40)
+    assert auto_scale(capped, left, right) == pytest.approx(0.5, rel=0.05) and len(capped.widths) > 2
+    pred = predict(wide, left, right, "auto").disparity  # at half size, back in input pixels
+    assert torch.allclose(pred, torch.full_like(pred, 64.0))
+    like = _Camera(fraction=1 / 8, reference=56)  # a camera like the training one's stays at its own size
+    assert auto_scale(like, left, right) == 1.0
+    with pytest.raises(ValueError, match="does not record"):
+        auto_scale(_Camera(1 / 8, None), left, right)

@@ -58,7 +58,12 @@ def test_train_runs_rounds_validates_and_leaves_a_self_describing_checkpoint(tmp
     assert "val_epe" in result.metrics and "val_d1_all" in result.metrics
     ckpt = torch.load(result.checkpoint, weights_only=True)
     assert (ckpt["arch"], ckpt["width"], ckpt["max_disp"]) == ("esnet", 0.0625, 192)
-    load_model(result.checkpoint)  # builds and loads strictly
+    # The training range that predict(scale="auto") aims for: 95 % of the training disparities (every pair of
+    # this small world), by numpy's percentile over the files read here.
+    train = SceneFlow(sf_root, split="train")
+    truth = np.concatenate([s["disparity"][s["valid"]] for s in (train[i] for i in range(len(train)))])
+    assert ckpt["reference_disparity"] == pytest.approx(np.percentile(truth, 95), abs=1e-3)
+    assert load_model(result.checkpoint).reference_disparity == ckpt["reference_disparity"]  # strict load
     steps = [s for s, k, _ in ctx.metrics if k == "train/loss"]
     assert steps == list(range(1, 8))  # one point per global step, rounds continue the count
     lrs = [v for _, k, v in ctx.metrics if k == "train/lr"]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -15,6 +16,7 @@ from esnet.data import (
     normalize,
     pad_to_multiple,
     random_crop,
+    random_scaled_crop,
     unpad,
 )
 
@@ -210,3 +212,66 @@ def test_no_ground_truth_and_eval_transform():
     assert e["left"].shape == (3, 60, 80) and e["disparity"].shape == (1, 60, 80)
     np.testing.assert_allclose(e["left_img"].permute(1, 2, 0).numpy(), raw_sample()["left"] / 255.0, atol=1e-6)
     np.testing.assert_allclose(denormalize(e["left"]), e["left_img"], atol=1e-5)
+
+
+def _shifted_pair(h: int, w: int, d: int, seed: int = 0) -> dict:
+    """A fronto-parallel plane at disparity d: left(x) = right(x - d)."""
+    rng = np.random.default_rng(seed)
+    tex = cv2.GaussianBlur(rng.integers(0, 256, (h, w + d, 3)).astype(np.uint8), (0, 0), 1.5)
+    return {
+        "id": "plane",
+        "left": tex[:, :w].copy(),
+        "right": tex[:, d:].copy(),
+        "disparity": np.full((h, w), float(d), np.float32),
+        "valid": np.ones((h, w), bool),
+        "occlusion": np.zeros((h, w), bool),
+    }
+
+
+def test_a_zoomed_crop_is_the_crop_of_the_resized_pair_with_disparities_scaled():
+    s = _shifted_pair(40, 120, 4)
+    out = random_scaled_crop(s, (32, 96), np.random.default_rng(3), (1.5, 1.5))
+    # Independent reference: resize the whole pair with cv2.resize (same pixel-centre convention), then crop at
+    # the offset the same generator draws after the factor.
+    rng = np.random.default_rng(3)
+    rng.uniform()
+    y, x = int(rng.integers(0, 60 - 32 + 1)), int(rng.integers(0, 180 - 96 + 1))
+    for key in ("left", "right"):
+        ref = cv2.resize(s[key], (180, 60), interpolation=cv2.INTER_LINEAR)[y : y + 32, x : x + 96]
+        assert np.abs(out[key].astype(int) - ref.astype(int)).max() <= 1, key
+    assert out["disparity"].shape == (32, 96) and np.allclose(out["disparity"], 6.0)
+    assert out["valid"].dtype == bool and out["valid"].all() and not out["occlusion"].any()
+    # The zoomed pair is still a pair at the zoomed disparity: left(u) = right(u - 6).
+    left, right = out["left"].astype(float), out["right"].astype(float)
+    assert np.abs(left[:, 6:] - right[:, :-6]).mean() < 2.0
+    assert np.abs(left[:, 4:] - right[:, :-4]).mean() > 3 * np.abs(left[:, 6:] - right[:, :-6]).mean()
+
+
+def test_the_zoom_factor_is_raised_until_the_crop_fits_and_draws_are_fixed_in_number():
+    s = raw_sample(40, 80)
+    rng = np.random.default_rng(0)
+    out = random_scaled_crop(s, (32, 64), rng, (0.25, 0.5))  # 0.5 x 80 = 40 < 64: raised to 64 / 80
+    assert out["left"].shape == (32, 64, 3)
+    assert np.isin(np.round(out["disparity"] / 0.8), s["disparity"]).all()  # source values, times the raised 0.8
+    ref = np.random.default_rng(0)
+    ref.uniform(), ref.integers(0, 1), ref.integers(0, 1)
+    assert rng.bit_generator.state == ref.bit_generator.state
+    for key in ("valid", "valid_noc", "occlusion", "fg"):
+        assert out[key].dtype == bool and out[key].shape == (32, 64)
+
+
+def test_nearest_sampling_never_invents_a_disparity_between_two_surfaces():
+    s = _shifted_pair(40, 120, 4)
+    s["disparity"][:, 60:] = 20.0  # an edge: only 4 x s and 20 x s may appear
+    out = random_scaled_crop(s, (32, 96), np.random.default_rng(1), (1.2, 1.9))
+    values = np.unique(out["disparity"])
+    assert len(values) == 2 and np.isclose(values[1] / values[0], 5.0)
+
+
+def test_train_transform_without_a_scale_is_the_plain_crop_bitwise():
+    s = raw_sample()
+    a = TrainTransform((32, 48))(s, np.random.default_rng(5))
+    b = TrainTransform((32, 48), scale=(1.0, 1.0))(s, np.random.default_rng(5))
+    assert_same(a, b)
+    c = TrainTransform((32, 48), scale=(1.5, 2.0))(s, np.random.default_rng(5))
+    assert c["left"].shape == a["left"].shape and not torch.equal(a["disparity"], c["disparity"])

@@ -28,6 +28,7 @@ _EXPORTS: dict[str, str] = {
     "normalize": "transforms",
     "pad_to_multiple": "transforms",
     "random_crop": "transforms",
+    "random_scaled_crop": "transforms",
     "read_disparity_png": "io",
     "read_image": "io",
     "read_mask_png": "io",

@@ -27,6 +27,7 @@ __all__ = [
     "normalize",
     "pad_to_multiple",
     "random_crop",
+    "random_scaled_crop",
     "unpad",
 ]
 
@@ -72,6 +73,54 @@ def random_crop(
             padded[: v.shape[0], : v.shape[1]] = v
             v = padded
         out[key] = v
+    return out
+
+
+_SCALED_KEYS = ("disparity", "proxy")  # maps in px of disparity: their values scale with the image
+
+
+def random_scaled_crop(
+    sample: Mapping,
+    size: tuple[int, int],
+    rng: np.random.Generator,
+    scale: tuple[float, float],
+    kitti_rule: bool = False,
+    top: int = 0,
+) -> dict:
+    """Zoom the whole pair by a random factor ``s``, then crop ``size = (h, w)`` as :func:`random_crop` does.
+
+    ``s`` is log-uniform in ``scale = (lo, hi)``, raised where needed so the zoomed image still holds the crop (a
+    crop never reaches past the image). Both axes zoom by ``s`` and disparity maps (``disparity``, ``proxy``) are
+    multiplied by it, so the pair stays a rectified pair of a camera ``s`` times finer: the network sees
+    disparities ``s`` times larger than the dataset holds. Only the crop is resampled (one affine warp per map,
+    pixel centres mapped exactly): views bilinear, disparities and masks nearest, so no disparity is invented
+    across an edge and masks stay masks. RNG draws: the factor, then the crop's y and x (in zoomed pixels).
+    """
+    h, w = int(size[0]), int(size[1])
+    H, W = sample["left"].shape[:2]
+    lo, hi = float(scale[0]), float(scale[1])
+    s = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
+    s = max(s, h / H, w / W)
+    zh, zw = int(H * s), int(W * s)
+    lo_y = min(max(zh // 4 if kitti_rule else 0, top), zh - h)
+    y = int(rng.integers(lo_y, zh - h + 1))
+    x = int(rng.integers(0, zw - w + 1))
+    # Output pixel (u, v) of the crop samples the source at ((u + x + 0.5) / s - 0.5, (v + y + 0.5) / s - 0.5).
+    m = np.asarray([[1 / s, 0, (x + 0.5) / s - 0.5], [0, 1 / s, (y + 0.5) / s - 0.5]], np.float64)
+    flags = cv2.WARP_INVERSE_MAP
+    out = dict(sample)
+    for key in _spatial_keys(sample):
+        v = sample[key]
+        if v.dtype == bool:
+            warped = cv2.warpAffine(
+                v.view(np.uint8), m, (w, h), flags=flags | cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE
+            ).astype(bool)
+        else:
+            interp = cv2.INTER_LINEAR if v.ndim == 3 else cv2.INTER_NEAREST
+            warped = cv2.warpAffine(v, m, (w, h), flags=flags | interp, borderMode=cv2.BORDER_REPLICATE)
+            if key in _SCALED_KEYS:
+                warped = warped * np.float32(s)
+        out[key] = warped
     return out
 
 
@@ -257,14 +306,15 @@ def _to_tensors(sample: Mapping, left: np.ndarray, right: np.ndarray) -> dict:
 
 
 class TrainTransform:
-    """Random crop, per-view colour jitter, ImageNet normalisation; ``(raw_sample, rng) -> tensors``.
+    """Random crop (optionally of the pair zoomed by a random factor in ``scale``, :func:`random_scaled_crop`),
+    per-view colour jitter, ImageNet normalisation; ``(raw_sample, rng) -> tensors``.
 
     Output: ``left``/``right`` float32 (3, h, w) jittered + normalised (network input);
     ``left_img``/``right_img`` float32 (3, h, w) in [0, 1], cropped but not jittered (photometric loss);
     ``disparity`` float32 (1, h, w) and ``valid`` bool (1, h, w) when present; ``valid_noc``,
     ``occlusion``, ``fg`` bool (1, h, w) when present; ``proxy`` float32 / ``proxy_valid`` bool (1, h, w) when
-    present (sparse labels of a classical matcher, stages.batches.WithProxies); ``id`` str. RNG draws: crop y,
-    x, then three jitter factors for the left view, then three for the right view.
+    present (sparse labels of a classical matcher, stages.batches.WithProxies); ``id`` str. RNG draws: the zoom
+    factor (with ``scale`` only), crop y, x, then three jitter factors for the left view, then three for the right.
     """
 
     def __init__(
@@ -275,6 +325,7 @@ class TrainTransform:
         style: str = "symmetric",
         lighting: float = 0.1,
         crop_top: int = 0,
+        scale: tuple[float, float] | None = None,
     ) -> None:
         if style not in ("authors", "symmetric"):
             raise ValueError(f"unknown jitter style {style!r}: expected 'authors' or 'symmetric'")
@@ -284,12 +335,16 @@ class TrainTransform:
         self.style = style
         self.lighting = float(lighting) if style == "authors" else 0.0
         self.crop_top = int(crop_top)
+        self.scale = None if scale is None or tuple(scale) == (1.0, 1.0) else (float(scale[0]), float(scale[1]))
 
     def __call__(self, sample: Mapping, rng: np.random.Generator) -> dict:
         authors = self.style == "authors" and self.jitter > 0  # jitter 0: no colour augmentation at all
         # The authors' contrast uses the whole image's mean, taken before the crop.
         means = [np.dot(cv2.mean(sample[k])[:3], _LUMA) / 255.0 for k in ("left", "right")] if authors else None
-        s = random_crop(sample, self.crop, rng, kitti_rule=self.kitti_rule, top=self.crop_top)
+        if self.scale is None:
+            s = random_crop(sample, self.crop, rng, kitti_rule=self.kitti_rule, top=self.crop_top)
+        else:
+            s = random_scaled_crop(sample, self.crop, rng, self.scale, kitti_rule=self.kitti_rule, top=self.crop_top)
         views = []
         for i, key in enumerate(("left", "right")):
             if authors:
@@ -304,7 +359,7 @@ class TrainTransform:
     def __repr__(self) -> str:
         return (
             f"TrainTransform(crop={self.crop}, jitter={self.jitter}, kitti_rule={self.kitti_rule}, "
-            f"style={self.style!r}, lighting={self.lighting}, crop_top={self.crop_top})"
+            f"style={self.style!r}, lighting={self.lighting}, crop_top={self.crop_top}, scale={self.scale})"
         )
 
 

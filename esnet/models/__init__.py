@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from .authors import AuthorsCheckpointError, load_authors_checkpoint, to_authors_state_dict
 from .checkpoint import CheckpointLoadError, load_model, read_checkpoint, save_model
-from .inference import Prediction, predict
+from .inference import Prediction, auto_scale, predict
 from .network import ARCHITECTURES, StereoNet, StereoOutput, check_inputs
 
 
@@ -26,6 +26,7 @@ __all__ = [
     "Prediction",
     "StereoNet",
     "StereoOutput",
+    "auto_scale",
     "build_model",
     "check_inputs",
     "load_authors_checkpoint",

@@ -31,6 +31,9 @@ def model_state(model: StereoNet, **meta: Any) -> dict:
         "arch": model.arch,
         "width": model.width,
         "max_disp": model.max_disp,
+        # The disparity (px) below which 95 % of the training ground truth lies: what `predict(scale="auto")`
+        # brings a new camera's disparities to. None where unknown (e.g. weights converted from the authors').
+        "reference_disparity": model.reference_disparity,
         "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
         "meta": meta,
     }
@@ -66,4 +69,6 @@ def load_model(path: str | os.PathLike, map_location: str | torch.device = "cpu"
         model.load_state_dict(ckpt["state_dict"])
     except RuntimeError as exc:
         raise CheckpointLoadError(f"{path}: weights do not match {ckpt['arch']} width {ckpt['width']}: {exc}") from None
+    ref = ckpt.get("reference_disparity")  # absent in checkpoints written before it existed
+    model.reference_disparity = None if ref is None else float(ref)
     return model.to(map_location)

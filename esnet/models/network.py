@@ -86,6 +86,8 @@ class StereoNet(nn.Module):
         self.arch, self.width, self.max_disp = arch, float(width), int(max_disp)
         # Training only: BatchNorm statistics per view in the encoder's stem (the authors'), set by the trainer.
         self.per_view_norm = False
+        # px: 95 % of the training disparities lie below it (set by the trainer, kept in checkpoints); see predict.
+        self.reference_disparity: float | None = None
 
         def ch(n: int) -> int:
             return max(1, round(n * width))

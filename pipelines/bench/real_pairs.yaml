@@ -16,7 +16,7 @@ experiment: real-pairs
 datasets:
   real: {kind: pairs, root: "${PAIRS_ROOT:-data/pairs}"}
 stages:
-  real_zero: {kind: evaluate, from: sf, data: real, visualize: 4}
+  real_zero: {kind: evaluate, from: sf, data: real, visualize: 4, scale: auto}
   real_sgbm: {kind: evaluate, method: sgbm, data: real, visualize: 4}
   real_pre: {kind: pretrain, from: sf, data: real, iterations: 200, batch_size: 1, crop: [256, 512]}
-  real_adapted: {kind: evaluate, from: real_pre, data: real, visualize: 4}
+  real_adapted: {kind: evaluate, from: real_pre, data: real, visualize: 4, scale: auto}

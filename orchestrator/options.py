@@ -1,0 +1,36 @@
+"""Click options shared by several `orchestrate` commands."""
+
+from __future__ import annotations
+
+import click
+
+device_option = click.option(
+    "--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True,
+    help="Where the network runs (auto: CUDA when available, else the CPU).",
+)  # fmt: skip
+
+
+class Scale(click.ParamType):
+    """A resize factor in (0, 4], or `auto`."""
+
+    name = "FACTOR|auto"
+
+    def convert(self, value, param, ctx):
+        if isinstance(value, float) or value == "auto":
+            return value
+        try:
+            factor = float(value)
+        except ValueError:
+            self.fail(f"{value!r} is neither a factor nor 'auto'", param, ctx)
+        if not 0 < factor <= 4:
+            self.fail(f"{value!r}: a factor must lie in (0, 4]", param, ctx)
+        return factor
+
+
+def scale_option(default: str):
+    return click.option(
+        "--scale", type=Scale(), default=default, show_default=True,
+        help="Resize the views by this factor for the network (its disparity comes back at the pair's size). "
+             "auto: the factor that brings the pair's disparities to the range the network was trained on "
+             "(for a camera unlike the training one's; checkpoints from before it existed need a number).",
+    )  # fmt: skip
