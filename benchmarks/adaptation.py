@@ -7,7 +7,8 @@ only scores.
         --iterations 200 --crop 256 512 --batch 1 --lr 1e-4 --lr 2e-5 --seed 0 --seed 1 \
         --variant '' --variant batchnorm=frozen
 
-Each `--variant` is a comma-separated list of KEY=VALUE stage fields (YAML values) tried with every LR and seed.
+Each `--variant` is a comma-separated list of KEY=VALUE stage fields (YAML values, e.g. `scale=[0.7,0.7]`) tried
+with every LR and seed. `--scale FACTOR|auto` also scores every network with its views resized by that factor.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import re
 import sys
 import tempfile
 import time
@@ -31,16 +33,23 @@ from esnet.data import build_dataset  # noqa: E402
 from esnet.models import load_model, read_checkpoint  # noqa: E402
 from stages import get_kind  # noqa: E402
 from stages.config import ModelConfig  # noqa: E402
+from stages.evaluation import predictions, sgbm_predictions  # noqa: E402
 from stages.evaluation import score as score_results  # noqa: E402
-from stages.evaluation import sgbm_predictions, validate  # noqa: E402
 from stages.local import LocalContext  # noqa: E402
 
 KEYS = ("epe", "d1_all", "bad2")
 
 
-def score(checkpoint: Path, target) -> dict[str, float]:
-    m = validate(load_model(checkpoint), target, torch.device("cpu"))
+def score(checkpoint: Path, target, scale: float | str = 1.0) -> dict[str, float]:
+    model = load_model(checkpoint)
+    m = score_results(predictions(model, target, torch.device("cpu"), scale=scale))
     return {k: round(m[k], 3) for k in KEYS}
+
+
+def scores(checkpoint: Path, target, scale: float | str) -> dict:
+    """Native-size scores, and with `--scale` those at that factor (`at_scale`)."""
+    out = score(checkpoint, target)
+    return out if scale == 1.0 else {**out, "at_scale": score(checkpoint, target, scale)}
 
 
 def main() -> None:
@@ -53,6 +62,7 @@ def main() -> None:
     p.add_argument("--lr", type=float, action="append")
     p.add_argument("--seed", type=int, action="append")
     p.add_argument("--variant", action="append", help="KEY=VALUE[,KEY=VALUE...] stage fields ('' = defaults)")
+    p.add_argument("--scale", default="1", help="also score at this inference factor, or auto (esnet.models.predict)")
     p.add_argument("--json", type=Path)
     args = p.parse_args()
     retain_freed_memory()
@@ -61,13 +71,14 @@ def main() -> None:
     target = build_dataset(kind, root, split or None)
     ckpt = read_checkpoint(args.checkpoint)
     model_cfg = ModelConfig(arch=ckpt["arch"], width=ckpt["width"], max_disp=ckpt["max_disp"])
-    before = score(args.checkpoint, target)
+    scale = args.scale if args.scale == "auto" else float(args.scale)
+    before = scores(args.checkpoint, target, scale)
     sgbm = {k: round(v, 3) for k, v in score_results(sgbm_predictions(target)).items() if k in KEYS}
     print(json.dumps({"before": before, "sgbm": sgbm}), flush=True)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for variant, lr, seed in itertools.product(args.variant or [""], args.lr or [None], args.seed or [0]):
-            fields = dict(kv.split("=", 1) for kv in variant.split(",") if kv)
+            fields = dict(kv.split("=", 1) for kv in re.split(r",(?![^\[]*\])", variant) if kv)  # scale=[a,b]
             config = {"data": "t", "iterations": args.iterations, "crop": list(args.crop),
                       "batch_size": args.batch, "runtime": {"num_workers": 1, "progress": False},
                       **{k: yaml.safe_load(v) for k, v in fields.items()}}  # fmt: skip
@@ -78,7 +89,7 @@ def main() -> None:
             ctx = LocalContext("adapt", cfg, model_cfg, work, {"t": target}, seed=seed, upstream=args.checkpoint)
             t0 = time.perf_counter()
             result = get_kind("pretrain").run(ctx)
-            after = score(result.checkpoint, target)
+            after = scores(result.checkpoint, target, scale)
             row = {
                 "variant": variant,
                 "lr": cfg.lr,

@@ -316,6 +316,42 @@ def test_evaluate_command_writes_one_prediction_per_pair_without_ground_truth(tm
     assert read_pfm(out / "a.pfm").shape == (H, W)
 
 
+def test_evaluate_and_predict_at_a_scale_score_and_write_at_the_pairs_own_size(tmp_path, one_thread):
+    from esnet.data import read_pfm
+    from esnet.models import build_model, save_model
+
+    truth = folder(tmp_path / "t", names=("a", "b"), disparity="pfm")
+    old, new = tmp_path / "old.pt", tmp_path / "new.pt"
+    model = build_model("esnet", width=0.0625)
+    save_model(model, old, stage="t", seed=0, steps=0)  # records no training range, as checkpoints before it
+    model.reference_disparity = 1.0  # an untrained net answers small disparities: pretend it was trained on tinier
+    save_model(model, new, stage="t", seed=0, steps=0)
+    report = tmp_path / "r.json"
+    pred = tmp_path / "pred"
+    ok = invoke("evaluate", "--checkpoint", new, "--data", f"pairs={truth}", "--scale", "0.5", "--json", report,
+                "--save-predictions", pred)  # fmt: skip
+    assert ok.exit_code == 0, ok.output
+    assert [p["scale"] for p in json.loads(report.read_text())["pairs"]] == [0.5, 0.5]
+    assert read_pfm(pred / "a.pfm").shape == (H, W)
+    auto = invoke("evaluate", "--checkpoint", new, "--data", f"pairs={truth}", "--scale", "auto", "--json", report)
+    assert auto.exit_code == 0, auto.output
+    assert all(0.25 <= p["scale"] <= 1 for p in json.loads(report.read_text())["pairs"])
+    for args, phrase in [
+        (("--checkpoint", old, "--scale", "auto"), "records no training disparity range for --scale auto"),
+        (("--method", "sgbm", "--scale", "0.5"), "--scale applies to a network under the devkit protocol only"),
+    ]:
+        bad = invoke("evaluate", "--data", f"pairs={truth}", *args)
+        assert bad.exit_code == 2 and phrase in one_error_line(bad), bad.output
+    for value, phrase in [("9", "a factor must lie in (0, 4]"), ("big", "is neither a factor nor 'auto'")]:
+        bad = invoke("evaluate", "--checkpoint", new, "--data", f"pairs={truth}", "--scale", value)  # click's usage
+        assert bad.exit_code == 2 and phrase in bad.output.strip().splitlines()[-1] and "Traceback" not in bad.output
+    # `predict` defaults to auto, and falls back to the native size where the checkpoint records no range.
+    left, right = truth / "left" / "a.png", truth / "right" / "a.png"
+    native = invoke("predict", "--checkpoint", old, left, right, "--out", tmp_path / "d.pfm")
+    assert native.exit_code == 0 and native.output.strip().endswith("(scale 1)"), native.output
+    assert read_pfm(tmp_path / "d.pfm").shape == (H, W)
+
+
 # --------------------------------------------------------------------------------------------- one list of kinds
 
 

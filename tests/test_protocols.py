@@ -295,6 +295,33 @@ def test_protocol_enters_the_key_only_when_not_the_default():
         EvaluateConfig.model_validate({**base, "protocol": "paper"})
 
 
+def test_scale_enters_the_key_only_when_not_the_native_size_and_never_with_sgbm_or_the_authors_protocol():
+    from stages.kinds_config import PretrainConfig, TrainConfig
+
+    base = {"data": "k:val"}
+    native = EvaluateConfig.model_validate(base)
+    assert (
+        "scale" not in native.key_fields()
+        and native.key_fields() == EvaluateConfig.model_validate({**base, "scale": 1}).key_fields()
+    )
+    assert EvaluateConfig.model_validate({**base, "scale": "auto"}).key_fields()["scale"] == "auto"
+    assert EvaluateConfig.model_validate({**base, "scale": 0.5}).key_fields()["scale"] == 0.5
+    for bad in (
+        {"scale": 0},
+        {"scale": "half"},
+        {"scale": 0.5, "method": "sgbm"},
+        {"scale": 0.5, "protocol": "authors"},
+    ):
+        with pytest.raises(ValueError):
+            EvaluateConfig.model_validate({**base, **bad})
+    # Training zoom: unset leaves the key as before the field; [low, high] must be ordered.
+    train = {"data": "k", "preset": "quick"}
+    assert "scale" not in TrainConfig.model_validate(train).key_fields()
+    assert TrainConfig.model_validate({**train, "scale": [0.8, 1.6]}).key_fields()["scale"] == [0.8, 1.6]
+    with pytest.raises(ValueError, match="low <= high"):
+        PretrainConfig.model_validate({"data": "k", "iterations": 1, "scale": [2, 1]})
+
+
 def test_geometry_refuses_kinds_the_authors_never_evaluated():
     assert authors_geometry("sceneflow", 540, 960).mode == "resize"
     assert authors_geometry("kitti2015", 375, 1242).mode == "pad"
