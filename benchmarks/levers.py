@@ -58,6 +58,7 @@ class Recipe:
     amp: str = "off"
     clip: float = 0.0
     mask: float = 0.0  # ESNet-M: weight of the visibility-mask BCE (0 = the paper's implicit mask)
+    mask_end: float = -1.0  # >= 0: the mask weight moves linearly from `mask` at the start to this at the end
     threads: int = 2
     precise_bn: int = 0  # batches of BatchNorm recalibration before each test pass (the stage's bn_recalibrate)
     ema: float = 0.0  # also score an exponential moving average of the weights, this decay per step (0 = none)
@@ -135,7 +136,8 @@ def train(r: Recipe, train_set, test_set, iterations: int, eval_every: int, seed
             weights = schedule.weights_at(it, iterations)
             loss = supervised_loss(list(out.disparities), batch["disparity"], batch["valid"], weights=weights)
             if r.mask and out.mask_logits is not None:
-                loss = loss + r.mask * mask_loss(out.mask_logits, batch["occlusion"])
+                w = r.mask if r.mask_end < 0 else r.mask + (r.mask_end - r.mask) * it / max(1, iterations - 1)
+                loss = loss + w * mask_loss(out.mask_logits, batch["occlusion"])
         opt.zero_grad(set_to_none=True)
         loss.backward()
         if r.clip:

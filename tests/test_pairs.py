@@ -335,7 +335,7 @@ def test_evaluate_and_predict_at_a_scale_score_and_write_at_the_pairs_own_size(t
     assert read_pfm(pred / "a.pfm").shape == (H, W)
     auto = invoke("evaluate", "--checkpoint", new, "--data", f"pairs={truth}", "--scale", "auto", "--json", report)
     assert auto.exit_code == 0, auto.output
-    assert all(0.25 <= p["scale"] <= 1 for p in json.loads(report.read_text())["pairs"])
+    assert all(0.125 <= p["scale"] <= 1 for p in json.loads(report.read_text())["pairs"])
     for args, phrase in [
         (("--checkpoint", old, "--scale", "auto"), "records no training disparity range for --scale auto"),
         (("--method", "sgbm", "--scale", "0.5"), "--scale applies to a network under the devkit protocol only"),

@@ -25,7 +25,7 @@ class Prediction:
 
 # `scale="auto"`: the factor stops moving when a pass changes it by less than this fraction; it never goes below
 # AUTO_FLOOR, and a factor of AUTO_NATIVE or more runs at the native size (a camera like the training one).
-AUTO_PASSES, AUTO_TOLERANCE, AUTO_FLOOR, AUTO_NATIVE = 4, 0.05, 0.25, 0.8
+AUTO_PASSES, AUTO_TOLERANCE, AUTO_FLOOR, AUTO_NATIVE = 4, 0.05, 0.125, 0.8
 AUTO_QUANTILE = 0.95
 
 
@@ -65,7 +65,7 @@ def auto_scale(model: StereoNet, left: torch.Tensor, right: torch.Tensor) -> flo
     ``model.reference_disparity`` (95 % of the training disparities lie below it) and ``d`` the 95th percentile
     of the network's own prediction at the current factor, in pixels of the resized views. A network
     underestimates disparities beyond its range, so the factor is refined by a few passes, each at the last
-    factor, until it moves by less than 5 %; it stays within [0.25, 1], and 0.8 or more means the native size
+    factor, until it moves by less than 5 %; it stays within [0.125, 1], and 0.8 or more means the native size
     (only cameras with clearly larger disparities are resized: shrinking costs detail). ValueError when the
     model records no reference (weights from before it existed, or converted ones): give a number instead."""
     ref = getattr(model, "reference_disparity", None)
