@@ -143,7 +143,14 @@ class Evaluate(_Kind):
             results = sgbm_predictions(dataset, cfg.sgbm.params(), cfg.max_pairs)
         else:
             device = set_up(cfg.runtime, ctx.seed)
-            results = predictions(_model_for(ctx, device), dataset, device, cfg.max_pairs, cfg.protocol, cfg.scale)
+            model = _model_for(ctx, device)
+            if cfg.scale == "auto" and model.reference_disparity is None:
+                raise ValueError(
+                    f"`scale: auto` needs the training disparity range, which {ctx.upstream or 'an untrained network'}"
+                    " does not record (written before checkpoints kept it): train it again (delete its stage folder),"
+                    " or give a factor, e.g. `scale: 0.5`"
+                )
+            results = predictions(model, dataset, device, cfg.max_pairs, cfg.protocol, cfg.scale)
         folder = ctx.work_dir / "visualizations"
         factors: list[float] = []
         artifacts: list[Path] = []
