@@ -22,7 +22,7 @@ import torch
 from torch import nn
 from torch.utils.data import Dataset
 
-from esnet.data import TrainTransform
+from esnet.data import DataError, TrainTransform
 from esnet.models import build_model, read_checkpoint, save_model
 from esnet.progress import Progress
 
@@ -91,10 +91,13 @@ def _reference_disparity(cfg, raw, ctx: StageContext, supervised: bool, pairs: i
     picks = np.unique(np.linspace(0, len(raw) - 1, min(pairs, len(raw))).round().astype(int))
     values = []
     for i in picks:
-        sample = raw[int(i)]
+        try:
+            sample = raw[int(i)]
+        except DataError:  # a bad pair is the training loop's to report or skip (`on_bad_sample`), not this one's
+            continue
         d = sample["disparity"][sample["valid"]]
         values.append(d[np.isfinite(d)])
-    values = np.concatenate(values)
+    values = np.concatenate(values) if values else np.zeros(0, np.float32)
     if not values.size:
         return None
     zoom = 1.0 if cfg.scale is None else math.sqrt(cfg.scale[0] * cfg.scale[1])
