@@ -31,6 +31,7 @@ from common import machine  # noqa: E402
 from esnet.allocator import retain_freed_memory  # noqa: E402
 from esnet.data import build_dataset  # noqa: E402
 from esnet.models import load_model, read_checkpoint  # noqa: E402
+from orchestrator.evaluate import parse_data  # noqa: E402
 from stages import get_kind  # noqa: E402
 from stages.config import ModelConfig  # noqa: E402
 from stages.evaluation import predictions, sgbm_predictions  # noqa: E402
@@ -66,9 +67,7 @@ def main() -> None:
     p.add_argument("--json", type=Path)
     args = p.parse_args()
     retain_freed_memory()
-    kind, _, rest = args.target.partition("=")
-    root, _, split = rest.partition(":")
-    target = build_dataset(kind, root, split or None)
+    target = build_dataset(*parse_data(args.target))
     ckpt = read_checkpoint(args.checkpoint)
     model_cfg = ModelConfig(arch=ckpt["arch"], width=ckpt["width"], max_disp=ckpt["max_disp"])
     scale = args.scale if args.scale == "auto" else float(args.scale)

@@ -32,6 +32,7 @@ from esnet.data import SceneFlow, TrainTransform, build_dataset  # noqa: E402
 from esnet.data.synthetic import generate  # noqa: E402
 from esnet.losses import mask_loss, supervised_loss  # noqa: E402
 from esnet.models import build_model, save_model  # noqa: E402
+from orchestrator.evaluate import parse_data  # noqa: E402
 from stages.batches import collate  # noqa: E402
 from stages.config import Round  # noqa: E402
 from stages.evaluation import predictions, validate  # noqa: E402
@@ -275,9 +276,7 @@ def main() -> None:
     test_set = InMemory(SceneFlow(root, split="test"))
     extra = {str(t): InMemory(SceneFlow(t, split="test")) for t in args.test_root or []}
     for text in args.test or []:
-        kind, _, rest = text.partition("=")
-        where, _, split = rest.rpartition(":") if ":" in rest else (rest, "", "")
-        extra[text] = InMemory(build_dataset(kind, where, split or None))
+        extra[text] = InMemory(build_dataset(*parse_data(text)))
     results = []
     for text in args.variant or ["base"]:
         for seed in args.seed or [0]:

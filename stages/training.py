@@ -72,8 +72,7 @@ def _kitti_rule(cfg, raw) -> bool:
     return cfg.kitti_crop_rule if cfg.kitti_crop_rule is not None else getattr(raw, "name", "") == "kitti2015"
 
 
-def _load_upstream(model: nn.Module, ctx: StageContext) -> None:
-    ckpt = read_checkpoint(ctx.upstream)
+def _load_upstream(model: nn.Module, ctx: StageContext, ckpt: dict) -> None:
     if ckpt["arch"] != ctx.model.arch or ckpt["width"] != ctx.model.width:
         raise ValueError(
             f"upstream checkpoint {ctx.upstream} holds {ckpt['arch']} width {ckpt['width']}, but this stage trains "
@@ -82,12 +81,9 @@ def _load_upstream(model: nn.Module, ctx: StageContext) -> None:
     model.load_state_dict(ckpt["state_dict"])
 
 
-def _reference_disparity(cfg, raw, ctx: StageContext, supervised: bool, pairs: int = 64) -> float | None:
+def _reference_disparity(cfg, raw, pairs: int = 64) -> float | None:
     """The 95th percentile of the disparities this stage trains on (of up to `pairs` pairs spread over the data,
-    times the zoom's geometric mean), which the checkpoint keeps for `predict(scale="auto")`. A stage that never
-    reads ground truth (pretrain) hands on its upstream network's value."""
-    if not supervised:
-        return read_checkpoint(ctx.upstream).get("reference_disparity") if ctx.upstream is not None else None
+    times the zoom's geometric mean), which the checkpoint keeps for `predict(scale="auto")`."""
     picks = np.unique(np.linspace(0, len(raw) - 1, min(pairs, len(raw))).round().astype(int))
     values = []
     for i in picks:
@@ -125,10 +121,18 @@ def run_training(
     device = set_up(rt, ctx.seed)
     amp = resolve_amp(device, cfg.amp)
     model = build_model(ctx.model.arch, ctx.model.width, ctx.model.max_disp)
-    model.reference_disparity = _reference_disparity(cfg, raw, ctx, needs_ground_truth)
     state = ctx.load_checkpoint()
-    if state is None and ctx.upstream is not None:
-        _load_upstream(model, ctx)
+    # The upstream file is read once: for its weights on a fresh start, and for its training range in a stage that
+    # never reads ground truth (pretrain hands it on; a supervised stage measures its own data's).
+    upstream = None
+    if ctx.upstream is not None and (state is None or not needs_ground_truth):
+        upstream = read_checkpoint(ctx.upstream)
+    if state is None and upstream is not None:
+        _load_upstream(model, ctx, upstream)
+    if needs_ground_truth:
+        model.reference_disparity = _reference_disparity(cfg, raw)
+    elif upstream is not None:
+        model.reference_disparity = upstream.get("reference_disparity")
     model.to(device)
     net = model
     if ctx.world_size > 1:

@@ -49,6 +49,16 @@ def _spatial_keys(sample: Mapping) -> list[str]:
     return [k for k, v in sample.items() if isinstance(v, np.ndarray) and v.ndim >= 2 and v.shape[:2] == hw]
 
 
+def _crop_origin(
+    image: tuple[int, int], crop: tuple[int, int], rng: np.random.Generator, kitti_rule: bool, top: int
+) -> tuple[int, int]:
+    """The crop's top-left (y, x): y uniform in [top, H - h] (KITTI rule: [H // 4, H - h]; either lower bound falls
+    back towards 0 on a short image), then x uniform in [0, W - w]; both always drawn."""
+    (H, W), (h, w) = image, crop
+    lo_y = min(max(H // 4 if kitti_rule else 0, top), max(H - h, 0))
+    return int(rng.integers(lo_y, max(H - h, 0) + 1)), int(rng.integers(0, max(W - w, 0) + 1))
+
+
 def random_crop(
     sample: Mapping, size: tuple[int, int], rng: np.random.Generator, kitti_rule: bool = False, top: int = 0
 ) -> dict:
@@ -62,9 +72,7 @@ def random_crop(
     """
     h, w = int(size[0]), int(size[1])
     H, W = sample["left"].shape[:2]
-    lo_y = min(max(H // 4 if kitti_rule else 0, top), max(H - h, 0))
-    y = int(rng.integers(lo_y, max(H - h, 0) + 1))
-    x = int(rng.integers(0, max(W - w, 0) + 1))
+    y, x = _crop_origin((H, W), (h, w), rng, kitti_rule, top)
     out = dict(sample)
     for key in _spatial_keys(sample):
         v = sample[key][y : y + h, x : x + w]
@@ -101,10 +109,9 @@ def random_scaled_crop(
     lo, hi = float(scale[0]), float(scale[1])
     s = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
     s = max(s, h / H, w / W)
-    zh, zw = int(H * s), int(W * s)
-    lo_y = min(max(zh // 4 if kitti_rule else 0, top), zh - h)
-    y = int(rng.integers(lo_y, zh - h + 1))
-    x = int(rng.integers(0, zw - w + 1))
+    # max(): H * (h / H) may round to just under h, and the crop must fit the zoomed image.
+    zh, zw = max(h, int(H * s)), max(w, int(W * s))
+    y, x = _crop_origin((zh, zw), (h, w), rng, kitti_rule, top)
     # Output pixel (u, v) of the crop samples the source at ((u + x + 0.5) / s - 0.5, (v + y + 0.5) / s - 0.5).
     m = np.asarray([[1 / s, 0, (x + 0.5) / s - 0.5], [0, 1 / s, (y + 0.5) / s - 0.5]], np.float64)
     flags = cv2.WARP_INVERSE_MAP
