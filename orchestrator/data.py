@@ -44,7 +44,7 @@ class Datasets:
             from esnet.data.synthetic import generate as synth
 
             synth(ds.kind, target, pairs=syn.pairs, seed=syn.seed, size=syn.size, test_pairs=syn.test_pairs,
-                  progress=True)  # fmt: skip
+                  progress=True, floors=syn.floors)  # fmt: skip
 
         return self.workspace.ensure_synthetic(synthetic_identity(ds), generate)
 

@@ -38,16 +38,17 @@ def synthetic_identity(dataset: DatasetSpec) -> str:
     syn = dataset.synthetic
     if syn is None:
         raise ValueError(f"dataset '{dataset.name}' is not synthetic")
-    return _digest(
-        {
-            "generator": SYNTHETIC_GENERATOR_VERSION,
-            "kind": dataset.kind,
-            "pairs": syn.pairs,
-            "seed": syn.seed,
-            "size": list(syn.size) if syn.size is not None else None,
-            "test_pairs": syn.test_pairs,
-        }
-    )
+    identity = {
+        "generator": SYNTHETIC_GENERATOR_VERSION,
+        "kind": dataset.kind,
+        "pairs": syn.pairs,
+        "seed": syn.seed,
+        "size": list(syn.size) if syn.size is not None else None,
+        "test_pairs": syn.test_pairs,
+    }
+    if syn.floors:  # only when set: the worlds without floors keep their identities
+        identity["floors"] = syn.floors
+    return _digest(identity)
 
 
 def plan_identity(dataset: DatasetSpec, split: str | None) -> str | None:

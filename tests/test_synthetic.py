@@ -278,3 +278,36 @@ def test_refuses_to_overwrite_foreign_data(tmp_path):
     assert (tmp_path / "training").is_dir()
     with pytest.raises(ValueError):
         generate("middlebury", tmp_path / "x", pairs=1)
+
+
+# --------------------------------------------------------------------------------------------- floors
+
+
+def test_floors_add_a_ground_plane_to_some_flying_training_scenes_and_leave_every_other_pair_as_it_was(tmp_path):
+    plain = tree_hashes(Path(generate("sceneflow", tmp_path / "a", pairs=20, seed=7, size=(96, 64), workers=1)["root"]))
+    floored = tree_hashes(
+        Path(generate("sceneflow", tmp_path / "b", pairs=20, seed=7, size=(96, 64), workers=2, floors=0.5)["root"])
+    )
+    changed = {k.rsplit("/", 1)[-1] for k in plain if k.endswith(".pfm") and plain[k] != floored[k]}
+    moved = [k for k in plain if plain[k] != floored[k] and "synthetic.json" not in k]
+    assert changed and all("TRAIN" in k or "Monkaa" in k for k in moved), moved  # test and Driving pairs as before
+    assert len(changed) < 20  # about half of the 18 flying training pairs
+    manifest = json.loads((tmp_path / "b" / "synthetic.json").read_text())
+    assert manifest["floors"] == 0.5 and "floors" not in json.loads((tmp_path / "a" / "synthetic.json").read_text())
+
+    # The floor meets the background along its row and nears the camera below it (a hand computation on the plane).
+    from esnet.data.synthetic.scenes import _flying_scene
+
+    rng = np.random.default_rng(0)
+    surfaces = _flying_scene(rng, 384, 192, floor=True)
+    background, floor = surfaces[0], surfaces[-1]
+    assert floor.role == "floor"
+    y_f = floor.shape.y0
+    (a0, b0, c0), (a1, b1, c1) = background.plane, floor.plane
+    for x in (0.0, 100.0, 383.0):
+        assert a1 * x + b1 * y_f + c1 == pytest.approx(a0 * x + b0 * y_f + c0, abs=1e-6)
+    assert 0.05 <= b1 - b0 <= 0.6 and a1 == a0
+    p = make_pair("sceneflow", 21, 0, (384, 192), floors=1.0)  # its floor shows below row y_f where nothing covers it
+    assert not np.array_equal(p["disparity"], make_pair("sceneflow", 21, 0, (384, 192))["disparity"])
+    with pytest.raises(ValueError, match="floors"):
+        generate("kitti2015", tmp_path / "k", pairs=1, size=(96, 64), floors=0.5)

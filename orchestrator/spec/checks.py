@@ -56,6 +56,12 @@ def _dataset(name: str, ds: _DatasetModel, node: _Node) -> DatasetSpec:
             f"dataset '{name}': there is no synthetic generator for {ds.kind} "
             f"(only for {', '.join(SYNTHETIC_KINDS)}): give `root:` instead",
         )
+    if ds.synthetic is not None and ds.synthetic.floors and ds.kind != "sceneflow":
+        raise SpecError(
+            at("synthetic"),
+            f"dataset '{name}': `floors` adds ground planes to flying scenes, which only sceneflow worlds have "
+            "(road worlds have their road): remove it",
+        )
     if ds.root is not None and not ds.root.strip():
         raise SpecError(at("root"), f"dataset '{name}': `root` is empty (set the variable it reads, or the path)")
     if ds.pass_ is not None and ds.kind != "sceneflow":

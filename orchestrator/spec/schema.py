@@ -37,6 +37,8 @@ class SyntheticSpec(Strict):
     seed: Annotated[int, Field(ge=0, le=MAX_SEED)] = 0
     size: tuple[Annotated[int, Field(gt=0, le=8192)], Annotated[int, Field(gt=0, le=8192)]] | None = None
     test_pairs: Annotated[int, Field(ge=0, le=100_000)] | None = None
+    # sceneflow: the share of flying training scenes given a ground plane (0: the world as before the option).
+    floors: Annotated[float, Field(ge=0, le=1)] = 0.0
 
 
 class _DatasetModel(Strict):

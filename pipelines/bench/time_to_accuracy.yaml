@@ -12,7 +12,9 @@ model: {arch: esnet, width: 0.25}
 # val_every draws the learning curve (validation changes no weight; never part of a key).
 runtime: {num_workers: 0, threads: 2, log_every: 50, checkpoint_every: 500, val_every: 500}
 datasets:
-  sf: {kind: sceneflow, synthetic: {pairs: 1000, seed: 21, size: [384, 192], test_pairs: 16}}
+  # floors: half the flying training scenes get a ground plane (session 14: the same Scene Flow test, stand-ins of
+  # other cameras -4 to -7 points of bad-2 over two seeds); the 16 test pairs are those of the world without.
+  sf: {kind: sceneflow, synthetic: {pairs: 1000, seed: 21, size: [384, 192], test_pairs: 16, floors: 0.5}}
 stages:
   sf: {kind: train, data: "sf:train", val: "sf:test", preset: quick, iterations_per_round: 2500}
   sf_test: {kind: evaluate, from: sf, data: "sf:test", visualize: 4}

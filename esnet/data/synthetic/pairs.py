@@ -106,11 +106,14 @@ def make_pair(
     subset: str | None = None,
     *,
     right_occlusion: bool = True,
+    floors: float = 0.0,
 ) -> dict:
     """Render one synthetic pair in memory (what ``generate`` writes for that pair).
 
     subset: sceneflow ``FlyingThings3D`` (default), ``Monkaa`` or ``Driving``; ignored otherwise.
     right_occlusion: also compute ``occlusion_right`` (one more visibility pass; only Scene Flow writes it).
+    floors: the chance that a flying scene (FlyingThings3D, Monkaa) of the training split gets a ground plane,
+    drawn from its own generator so the other pairs stay byte-identical.
     Returns numpy arrays, all (H, W[, 3]): ``left``, ``right`` uint8 RGB as written (finalpass for Scene
     Flow); ``left_clean``, ``right_clean`` uint8 without photometric differences; ``disparity``,
     ``disparity_right`` float32 dense px; ``occlusion``, ``occlusion_right`` bool (True = not visible in the
@@ -125,7 +128,8 @@ def make_pair(
     if kind == "sceneflow" and subset == "Driving":
         surfaces = _road_scene(rng, W, H, sky_disp=0.5)  # Scene Flow's sky dome has a (small) disparity
     elif kind == "sceneflow":
-        surfaces = _flying_scene(rng, W, H, monkaa=subset == "Monkaa")
+        floor = floors > 0 and split == "train" and _seed(seed, kind, split, subset + "/floor", index).random() < floors
+        surfaces = _flying_scene(rng, W, H, monkaa=subset == "Monkaa", floor=floor)
     else:
         surfaces = _road_scene(rng, W, H)
     _prepare(surfaces, rng, W, H)

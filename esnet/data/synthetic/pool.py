@@ -59,7 +59,14 @@ def _worker_main() -> None:
     job = json.load(sys.stdin)
     tasks = [
         _Task(
-            t["kind"], t["split"], t["subset"], t["index"], tuple(t["size"]), t["seed"], tuple(map(tuple, t["paths"]))
+            t["kind"],
+            t["split"],
+            t["subset"],
+            t["index"],
+            tuple(t["size"]),
+            t["seed"],
+            tuple(map(tuple, t["paths"])),
+            t["floors"],
         )
         for t in job["tasks"]
     ]
@@ -110,12 +117,14 @@ def generate(
     test_pairs: int | None = None,
     workers: int | None = None,
     progress: bool = False,
+    floors: float = 0.0,
 ) -> dict:
     """Write a synthetic dataset of `kind` (sceneflow, drivingstereo, kitti2015) under `root`.
 
     pairs: training pairs; test_pairs: test pairs (default max(2, pairs // 10)); size: (W, H) px, default
     the real dataset's (DEFAULT_SIZES); workers: processes (default: one per available core for large
-    jobs, 1 = in this process); progress: a bar or progress lines on stderr (esnet.progress). Regenerating
+    jobs, 1 = in this process); progress: a bar or progress lines on stderr (esnet.progress); floors (sceneflow):
+    the chance that a flying training scene gets a ground plane (0 = the world as before it existed). Regenerating
     over an earlier synthetic run (root holds synthetic.json)
     replaces its folders; other existing data under those folder names raises FileExistsError.
     Returns {kind, root, pairs, test_pairs, size, seconds, files}.
@@ -129,6 +138,8 @@ def generate(
     W, H = (int(v) for v in (size or DEFAULT_SIZES[kind]))
     if W < 32 or H < 32:
         raise ValueError(f"size must be at least 32x32, got {W}x{H}")
+    if not 0.0 <= floors <= 1.0 or (floors and kind != "sceneflow"):
+        raise ValueError(f"floors must be in [0, 1] and only for sceneflow worlds, got {floors} for {kind}")
     test_pairs = max(2, pairs // 10) if test_pairs is None else int(test_pairs)
     t0 = time.perf_counter()
     root = Path(root)
@@ -143,10 +154,12 @@ def generate(
         "seed": int(seed),
         "size": [W, H],
     }
+    if floors:
+        manifest["floors"] = float(floors)
     # Written first (incomplete) so an interrupted run is recognised as ours and may be replaced.
     _write_manifest(root, manifest, complete=False)
     make = {"sceneflow": _sceneflow_tasks, "drivingstereo": _drivingstereo_tasks, "kitti2015": _kitti_tasks}[kind]
-    tasks = make(root, int(pairs), test_pairs, (W, H), int(seed))
+    tasks = make(root, int(pairs), test_pairs, (W, H), int(seed), float(floors))
     if workers is None:
         workers = min(available_cores(), len(tasks)) if len(tasks) * W * H > 20 * 256 * 256 else 1
     with Progress(len(tasks), f"generating {kind} world", enabled=progress, unit="task") as bar:

@@ -34,8 +34,11 @@ def _pick(rng: np.random.Generator, probs: dict[str, float]) -> str:
 # ============================================================================================ flying scenes
 
 
-def _flying_scene(rng: np.random.Generator, W: int, H: int, monkaa: bool = False) -> list[_Surface]:
-    """FlyingThings3D-like (or Monkaa-like: fewer, bigger, weaker-textured objects) scene."""
+def _flying_scene(
+    rng: np.random.Generator, W: int, H: int, monkaa: bool = False, floor: bool = False
+) -> list[_Surface]:
+    """FlyingThings3D-like (or Monkaa-like: fewer, bigger, weaker-textured objects) scene; ``floor`` adds a ground
+    plane that meets the background at a random row and slants towards the camera below it."""
     s = W / 960.0
     # Background: slanted plane, 5-35 px (at 960 wide) at the centre.
     a = rng.uniform(-0.02, 0.02)
@@ -86,7 +89,22 @@ def _flying_scene(rng: np.random.Generator, W: int, H: int, monkaa: bool = False
         oa, ob = rng.uniform(-smax, smax, 2)
         oc = d0 - oa * cx - ob * cy
         objects.append(_Surface((oa, ob, oc), shape, _style_painter(_pick(rng, styles), s)))
+    if floor:  # drawn last, so a scene without a floor keeps every draw it had
+        objects.append(_floor(rng, (a, b, c), W, H, s, d_hi))
     return surfaces + objects
+
+
+def _floor(rng: np.random.Generator, background: tuple, W: int, H: int, s: float, d_hi: float) -> _Surface:
+    """A floor or ground plane: equal to the background along row y_f, nearer below it, reaching a disparity
+    between the background's + 8 px and 0.75 d_hi (at 960 px wide) on the bottom row. Its vertical slant (0.05 to
+    0.6 px of disparity per row) is what flying scenes lack and every street or room has (KITTI's road: ~0.33)."""
+    a, b, c = background
+    y_f = H * rng.uniform(0.3, 0.75)
+    bg_bottom = a * W / 2 + b * H + c
+    target = rng.uniform(bg_bottom + 8 * s, max(bg_bottom + 9 * s, 0.75 * d_hi))
+    k = float(np.clip((target - bg_bottom) / (H - y_f), 0.05, 0.6))
+    style = _pick(rng, {"leaves": 0.35, "noise": 0.35, "weak": 0.1, "stripes": 0.1, "checker": 0.1})
+    return _Surface((a, b + k, c - k * y_f), _Below(y_f), _style_painter(style, s), role="floor")
 
 
 # ============================================================================================ road scenes
