@@ -288,10 +288,12 @@ def test_floors_add_a_ground_plane_to_some_flying_training_scenes_and_leave_ever
     floored = tree_hashes(
         Path(generate("sceneflow", tmp_path / "b", pairs=20, seed=7, size=(96, 64), workers=2, floors=0.5)["root"])
     )
-    changed = {k.rsplit("/", 1)[-1] for k in plain if k.endswith(".pfm") and plain[k] != floored[k]}
+    left_truth = [k for k in plain if "/disparity/" in k and "/left/" in k]  # one file per pair
+    flying = [k for k in left_truth if "TRAIN" in k or "Monkaa" in k]
+    changed = [k for k in left_truth if plain[k] != floored[k]]
     moved = [k for k in plain if plain[k] != floored[k] and "synthetic.json" not in k]
-    assert changed and all("TRAIN" in k or "Monkaa" in k for k in moved), moved  # test and Driving pairs as before
-    assert len(changed) < 20  # about half of the 18 flying training pairs
+    assert all("TRAIN" in k or "Monkaa" in k for k in moved), moved  # test and Driving pairs as before
+    assert len(flying) == 18 and 0 < len(changed) < 18  # some of the 18 flying training pairs, not all
     manifest = json.loads((tmp_path / "b" / "synthetic.json").read_text())
     assert manifest["floors"] == 0.5 and "floors" not in json.loads((tmp_path / "a" / "synthetic.json").read_text())
 

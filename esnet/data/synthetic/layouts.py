@@ -84,7 +84,7 @@ def _write_obj_map(path: str, labels: np.ndarray) -> None:
     os.replace(tmp, path)
 
 
-def _sceneflow_tasks(root: Path, pairs: int, test_pairs: int, size, seed, floors: float) -> list[_Task]:
+def _sceneflow_tasks(root: Path, pairs: int, test_pairs: int, size, seed, floors: float = 0.0) -> list[_Task]:
     n_sub = max(1, pairs // 10) if pairs >= 3 else 0
     plan = [("FlyingThings3D", "train", pairs - 2 * n_sub), ("Monkaa", "train", n_sub), ("Driving", "train", n_sub)]
     plan.append(("FlyingThings3D", "test", test_pairs))
@@ -122,7 +122,7 @@ def _ds_stem(seq: str, i: int) -> str:
     return f"{seq}_{t.strftime('%Y-%m-%d-%H-%M-%S')}-{t.microsecond // 1000:03d}"
 
 
-def _drivingstereo_tasks(root: Path, pairs: int, test_pairs: int, size, seed, floors: float) -> list[_Task]:
+def _drivingstereo_tasks(root: Path, pairs: int, test_pairs: int, size, seed) -> list[_Task]:
     tasks = []
     for split, seqs, n in (("train", _DS_TRAIN_SEQS, pairs), ("test", _DS_TEST_SEQS, test_pairs)):
         per_seq = -(-n // len(seqs)) if n else 0
@@ -139,7 +139,7 @@ def _drivingstereo_tasks(root: Path, pairs: int, test_pairs: int, size, seed, fl
     return tasks
 
 
-def _kitti_tasks(root: Path, pairs: int, test_pairs: int, size, seed, floors: float) -> list[_Task]:
+def _kitti_tasks(root: Path, pairs: int, test_pairs: int, size, seed) -> list[_Task]:
     tasks = []
     for i in range(pairs):
         name = f"{i:06d}_10.png"

@@ -159,7 +159,8 @@ def generate(
     # Written first (incomplete) so an interrupted run is recognised as ours and may be replaced.
     _write_manifest(root, manifest, complete=False)
     make = {"sceneflow": _sceneflow_tasks, "drivingstereo": _drivingstereo_tasks, "kitti2015": _kitti_tasks}[kind]
-    tasks = make(root, int(pairs), test_pairs, (W, H), int(seed), float(floors))
+    extra = {"floors": float(floors)} if floors else {}  # only Scene Flow has flying scenes (checked above)
+    tasks = make(root, int(pairs), test_pairs, (W, H), int(seed), **extra)
     if workers is None:
         workers = min(available_cores(), len(tasks)) if len(tasks) * W * H > 20 * 256 * 256 else 1
     with Progress(len(tasks), f"generating {kind} world", enabled=progress, unit="task") as bar:
