@@ -20,7 +20,7 @@ from orchestrator import __version__
 from orchestrator.records import StageState
 
 from .console import table
-from .options import device_option, scale_option
+from .options import device_option, scale_option, seed_option, set_option
 from .spec import load_pipelines
 
 EXIT_FAILED, EXIT_BAD_INPUT, EXIT_BUSY, EXIT_STOPPED = 1, 2, 3, 130
@@ -78,13 +78,6 @@ workspace_option = click.option(
     "--workspace", "-w", type=click.Path(file_okay=False, path_type=Path), default=None,
     callback=_workspace_default, help="Workspace folder (default: $ORCHESTRATE_WORKSPACE, else ./runs).",
 )  # fmt: skip
-set_option = click.option(
-    "--set", "overrides", multiple=True, metavar="KEY.PATH=VALUE",
-    help="Override a pipeline value, e.g. --set stages.sf.batch_size=8 (repeatable).",
-)  # fmt: skip
-seed_option = click.option(
-    "--seed", "seeds", multiple=True, type=int, help="Run with this seed instead of the file's (repeatable)."
-)
 nnodes_option = click.option(
     "--nnodes", type=click.IntRange(1, 1024), default=1, show_default=True,
     help="Machines a DDP stage spans (local executor); the others run `orchestrate join`.",
@@ -281,13 +274,16 @@ def status(pipelines, workspace, overrides, seeds, as_json):
 @click.option("--baseline", metavar="PIPELINE",
               help="Add each row's difference from this pipeline (file or name) in the first metric, paired by "
                    "seed: mean ± std over the seeds both ran.")  # fmt: skip
+@set_option
+@seed_option
 @handles_errors
-def compare(pipelines, workspace, metrics, fmt, baseline):
-    """Compare schedules: one row per pipeline, final metrics as mean ± std over seeds, compute and reuse savings."""
+def compare(pipelines, workspace, metrics, fmt, baseline, overrides, seeds):
+    """Compare schedules: one row per pipeline, final metrics as mean ± std over seeds, compute and reuse savings.
+    With --set/--seed: the runs of that variant only (as `run` was given them)."""
     from .compare import compare_table
 
     try:
-        click.echo(compare_table(pipelines, workspace, metrics, fmt, baseline))
+        click.echo(compare_table(pipelines, workspace, metrics, fmt, baseline, overrides, seeds))
     except ValueError as exc:  # an unknown --baseline
         _fail(EXIT_BAD_INPUT, str(exc))
 

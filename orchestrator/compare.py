@@ -19,27 +19,73 @@ def _headline_order(name: str) -> tuple[int, str]:
     return (HEADLINE.index(metric) if metric in HEADLINE else len(HEADLINE), prefix)
 
 
-def rows_for(pipelines, workspace) -> tuple[list[dict], list[str]]:
-    from .spec import load_pipeline
+def rows_for(pipelines, workspace, overrides=(), seeds=()) -> tuple[list[dict], list[str]]:
+    """One row per pipeline file: the runs of the file as it reads now (with `overrides`, the variant `run
+    --set` ran), found by stage key, for `seeds` or else every seed it ran with here."""
+    from .spec import load_pipeline, load_pipelines
 
     ws = Workspace(workspace_path(workspace))
     rows, metric_names = [], []
     for path in pipelines:
-        spec = load_pipeline(path)
-        records = [r for r in ws.pipeline_records(spec.name) if r.finished] if ws.exists else []
+        spec = load_pipeline(path, overrides)
+        found = _runs(ws, load_pipelines([path], overrides, seeds or _seeds_run(ws, spec)))
         by_seed: dict[str, dict[int, float]] = {}
-        for r in records:
-            for k, v in (r.metrics or {}).items():
-                by_seed.setdefault(k, {})[r.seed] = float(v)
+        for seed, metrics in found:
+            for k, v in metrics.items():
+                by_seed.setdefault(k, {})[seed] = float(v)
         values = {k: list(v.values()) for k, v in by_seed.items()}
         for k in values:
             if k not in metric_names and k.rpartition("/")[2] in HEADLINE:
                 metric_names.append(k)
         rows.append({
             "schedule": spec.schedule, "pipeline": spec.name, "model": spec.model_label,
-            "seeds": sorted(r.seed for r in records), "values": values, "by_seed": by_seed,
+            "seeds": sorted(seed for seed, _ in found), "values": values, "by_seed": by_seed,
         })  # fmt: skip
     return rows, sorted(metric_names, key=_headline_order)
+
+
+def _seeds_run(ws: Workspace, spec) -> list[int]:
+    """The seeds any variant of the pipeline ran with here (its file's own when none did)."""
+    seeds = sorted({r.seed for r in ws.pipeline_records(spec.name)}) if ws.exists else []
+    return seeds or [spec.seed]
+
+
+def _runs(ws: Workspace, specs) -> list[tuple[int, dict[str, float]]]:
+    """(seed, final metrics) of each spec whose evaluations are done here under its own stage keys: a run of
+    an older version of the file is not one of its runs. A pipeline record holds only a seed's last run, so a
+    variant run before another is read from its evaluate stages' records (without compute figures: those
+    belong to a pipeline run)."""
+    from . import __version__
+    from .data import Datasets
+    from .graph import stage_keys
+    from .records import PipelineRecord, StageEntry, StageState
+    from .runner import final_metrics
+
+    out = []
+    if not ws.exists:
+        return out
+    for spec in specs:
+        keys = stage_keys(spec, Datasets(None).identity_or_none, __version__)
+        record = ws.pipeline_record(spec.name, spec.seed)
+        # a key unknown here (real data absent on this machine) cannot tell the run apart: trust the record
+        same = record is not None and record.keys.keys() == keys.keys()
+        if same and record.finished and all(k is None or record.keys[n] == k for n, k in keys.items()):
+            out.append((spec.seed, record.metrics or {}))
+            continue
+        evals = [n for n, st in spec.stages.items() if st.kind == "evaluate"]
+        done = {n: _stage_record(ws, keys[n]) for n in evals if keys[n] is not None}
+        if evals and all(done.get(n) is not None for n in evals):
+            entries = {n: StageEntry(key=keys[n], state=StageState.DONE, metrics=done[n].metrics) for n in evals}
+            metrics = final_metrics(spec, PipelineRecord(stages=entries))
+            out.append((spec.seed, {k: v for k, v in metrics.items() if k not in ("compute_s", "saved_by_reuse_s")}))
+    return out
+
+
+def _stage_record(ws: Workspace, key: str):
+    try:
+        return ws.stage(key).record()
+    except ValueError:  # damaged: as good as not done (the next run redoes it)
+        return None
 
 
 def _mean_std(values: list[float]) -> tuple[float | None, float | None]:
@@ -61,10 +107,10 @@ def paired_differences(row: dict, base: dict, metric: str) -> list[float]:
     return [mine[s] - theirs[s] for s in sorted(mine.keys() & theirs.keys())]
 
 
-def compare_table(pipelines, workspace, metrics, fmt: str, baseline: str | None = None) -> str:
+def compare_table(pipelines, workspace, metrics, fmt: str, baseline: str | None = None, overrides=(), seeds=()) -> str:
     """The comparison in `fmt`; with `baseline` (a pipeline file among `pipelines`, or its name), a column of
-    each row's paired difference from it in the first metric."""
-    rows, names = rows_for(pipelines, workspace)
+    each row's paired difference from it in the first metric; with `overrides`/`seeds`, that variant's runs."""
+    rows, names = rows_for(pipelines, workspace, overrides, seeds)
     names = list(metrics) or names
     base = None
     if baseline is not None:
@@ -118,7 +164,7 @@ def compare_table(pipelines, workspace, metrics, fmt: str, baseline: str | None 
         return "\n".join(lines) + f"\n\n{footer}"
 
     missing = [r["pipeline"] for r in rows if not r["seeds"]]
-    note = f"\n(no finished run yet for: {', '.join(missing)})" if missing else ""
+    note = f"\n(no finished run of the file as it reads now for: {', '.join(missing)})" if missing else ""
     return table([header, *body]) + f"\n{footer}" + note
 
 

@@ -4,6 +4,13 @@ from __future__ import annotations
 
 import click
 
+set_option = click.option(
+    "--set", "overrides", multiple=True, metavar="KEY.PATH=VALUE",
+    help="Override a pipeline value, e.g. --set stages.sf.batch_size=8 (repeatable).",
+)  # fmt: skip
+seed_option = click.option(
+    "--seed", "seeds", multiple=True, type=int, help="Run with this seed instead of the file's (repeatable)."
+)
 device_option = click.option(
     "--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True,
     help="Where the network runs (auto: CUDA when available, else the CPU).",

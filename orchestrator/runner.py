@@ -280,7 +280,7 @@ class Runner:
             finally:
                 done = box[0].stages  # in the plan's order, whichever thread finished first
                 record = replace(box[0], stages={p.name: done[p.name] for p in stages if p.name in done})
-                final = _final_metrics(spec, record)
+                final = final_metrics(spec, record)
                 record = replace(record, status=status, metrics=final)
                 if status == RunStatus.FINISHED:
                     self.tracker.log_metrics(parent, final, 0)
@@ -528,7 +528,7 @@ def _dataset_inputs(spec: PipelineSpec, st: StageSpec, workspace: Workspace, dat
     return out
 
 
-def _final_metrics(spec: PipelineSpec, record: PipelineRecord) -> dict[str, float]:
+def final_metrics(spec: PipelineSpec, record: PipelineRecord) -> dict[str, float]:
     """Metrics copied onto the parent run: each evaluate stage's (`eval/<m>` when there is one, else
     `<stage>/<m>`), compute spent and saved by reuse."""
     stages = record.stages

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -207,16 +208,24 @@ def test_plan_of_several_pipelines_shows_what_they_share(tmp_path):
 
 def test_compare_baseline_pairs_the_seeds(tmp_path):
     """Δ is computed seed by seed over the seeds both pipelines ran (hand-computed here), not from the means."""
+    from orchestrator import __version__
+    from orchestrator.data import Datasets
+    from orchestrator.graph import stage_keys
     from orchestrator.records import PipelineRecord, RunStatus
+    from orchestrator.spec import load_pipeline
     from orchestrator.store import Workspace
 
     ws = Workspace(tmp_path / "w").create()
     base = {0: 10.0, 1: 14.0, 2: 12.0}
     other = {0: 9.0, 1: 13.5, 3: 1.0}  # seed 3 has no partner; seed 2 is missing here
-    for name, values in (("smoke_sf_k", base), ("smoke_sf_ds_k", other)):
+    for path, values in ((SMOKE_SF_K, base), (SMOKE_SF_DS_K, other)):
         for seed, v in values.items():
-            metrics = {"eval/epe": v, "compute_s": 10.0, "saved_by_reuse_s": 2.5 if name == "smoke_sf_ds_k" else 0.0}
-            ws.write_pipeline_record(name, seed, PipelineRecord(status=RunStatus.FINISHED, seed=seed, metrics=metrics))
+            spec = load_pipeline(path).with_seed(seed)
+            keys = stage_keys(spec, Datasets(None).identity_or_none, __version__)
+            saved = 2.5 if spec.name == "smoke_sf_ds_k" else 0.0
+            metrics = {"eval/epe": v, "compute_s": 10.0, "saved_by_reuse_s": saved}
+            record = PipelineRecord(status=RunStatus.FINISHED, seed=seed, keys=keys, metrics=metrics)
+            ws.write_pipeline_record(spec.name, seed, record)
     args = ["compare", str(SMOKE_SF_K), str(SMOKE_SF_DS_K), "--workspace", str(ws.root), "--metric", "eval/epe"]
     data = json.loads(CliRunner().invoke(main, [*args, "--baseline", str(SMOKE_SF_K), "--format", "json"]).output)
     delta = {d["pipeline"]: d["delta"] for d in data}
@@ -239,6 +248,52 @@ def test_compare_baseline_pairs_the_seeds(tmp_path):
     assert CliRunner().invoke(main, [*before, "--baseline", "smoke_sf_k"]).output == table
     bad = CliRunner().invoke(main, [*args, "--baseline", "nope"])
     assert bad.exit_code == 2 and "--baseline nope: not among the compared pipelines" in bad.output
+
+
+def test_compare_shows_the_runs_of_the_file_as_it_reads_and_of_each_set_variant(tmp_path):
+    """The pipeline record keeps a seed's last run only: `compare --set` still finds an earlier variant by its
+    evaluate stage's key, and a run of what the file said before an edit is not shown as the file's."""
+    from orchestrator import __version__
+    from orchestrator.data import Datasets
+    from orchestrator.graph import stage_keys
+    from orchestrator.records import PipelineRecord, RunStatus, StageRecord
+    from orchestrator.spec import load_pipeline
+    from orchestrator.store import Workspace
+
+    ws = Workspace(tmp_path / "w").create()
+    variant = ("stages.k.iterations_per_round=5",)
+
+    def keys_of(overrides, seed):
+        spec = load_pipeline(SMOKE_SF_K, overrides).with_seed(seed)
+        return stage_keys(spec, Datasets(None).identity_or_none, __version__)
+
+    for seed, epe in ((0, 3.0), (1, 5.0)):  # the variant ran first: only its stage records remain
+        key = keys_of(variant, seed)["k_val"]
+        ws.stage(key).write_record(StageRecord(key=key, kind="evaluate", metrics={"epe": epe}))
+    for seed, epe in ((0, 4.0), (1, 6.0)):  # then the file as it reads: its runs are the pipeline records
+        metrics = {"eval/epe": epe, "compute_s": 7.0, "saved_by_reuse_s": 0.0}
+        record = PipelineRecord(status=RunStatus.FINISHED, seed=seed, keys=keys_of((), seed), metrics=metrics)
+        ws.write_pipeline_record("smoke_sf_k", seed, record)
+
+    def compare(*extra):
+        args = ["compare", str(SMOKE_SF_K), "-w", str(ws.root), "--metric", "eval/epe", "--format", "json", *extra]
+        result = CliRunner().invoke(main, args)
+        assert result.exit_code == 0, result.output
+        return json.loads(result.output)[0]
+
+    plain = compare()
+    assert plain["eval/epe"]["by_seed"] == {"0": 4.0, "1": 6.0} and plain["compute_s"]["n"] == 2
+    mine = compare("--set", variant[0])
+    assert mine["eval/epe"]["by_seed"] == {"0": 3.0, "1": 5.0} and mine["compute_s"]["n"] == 0
+    assert compare("--set", variant[0], "--seed", "1")["eval/epe"]["by_seed"] == {"1": 5.0}
+    # neither run is of a variant nobody ran, nor of the file once its k stage is edited
+    assert compare("--set", "stages.k.iterations_per_round=9")["seeds"] == []
+    edited = tmp_path / "edited"
+    shutil.copytree(SMOKE_SF_K.parents[1], edited)
+    path = edited / "smoke" / "sf_k.yaml"
+    path.write_text(path.read_text().replace("iterations_per_round: 3", "iterations_per_round: 4"))
+    table = CliRunner().invoke(main, ["compare", str(path), "-w", str(ws.root)]).output
+    assert "(no finished run of the file as it reads now for: smoke_sf_k)" in table
 
 
 def test_cli_evaluate_scores_a_checkpoint_and_writes_what_was_asked(tmp_path, sf_root):
