@@ -20,7 +20,7 @@ from orchestrator import __version__
 from orchestrator.records import StageState
 
 from .console import table
-from .options import device_option, scale_option, seed_option, set_option
+from .options import Size, device_option, scale_option, seed_option, set_option
 from .spec import load_pipelines
 
 EXIT_FAILED, EXIT_BAD_INPUT, EXIT_BUSY, EXIT_STOPPED = 1, 2, 3, 130
@@ -524,20 +524,19 @@ def data():
 @click.argument("out", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--pairs", type=click.IntRange(1, 100_000), default=200, show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--size", metavar="WxH", default=None, help="Image size (default: the real dataset's).")
+@click.option("--size", type=Size(), default=None, help="Image size (default: the real dataset's).")
+@click.option("--test-pairs", type=click.IntRange(1, 100_000), default=None, help="Default: pairs // 10, at least 2.")
+@click.option("--floors", type=click.FloatRange(0, 1), default=0.0, show_default=True,
+              help="sceneflow: the share of flying training scenes given a ground plane.")  # fmt: skip
 @handles_errors
-def synth(kind, out, pairs, seed, size):
-    """Write a synthetic world in KIND's real on-disk layout."""
+def synth(kind, out, pairs, seed, size, test_pairs, floors):
+    """Write a synthetic world in KIND's real on-disk layout (as a pipeline's `synthetic:` dataset would)."""
     from esnet.data.synthetic import generate
 
-    wh = None
-    if size:
-        try:
-            w, h = (int(x) for x in size.lower().split("x"))
-            wh = (w, h)
-        except ValueError:
-            _fail(EXIT_BAD_INPUT, f"--size {size!r}: expected WxH, e.g. 320x96")
-    summary = generate(kind, out, pairs=pairs, seed=seed, size=wh, progress=True)
+    try:  # its checks come before it writes anything
+        summary = generate(kind, out, pairs, seed, size, test_pairs, progress=True, floors=floors)
+    except (ValueError, FileExistsError) as exc:
+        _fail(EXIT_BAD_INPUT, str(exc))
     click.echo(json.dumps(summary, default=str))
 
 

@@ -17,6 +17,21 @@ device_option = click.option(
 )  # fmt: skip
 
 
+class Size(click.ParamType):
+    """An image size `WxH` in pixels, as (W, H)."""
+
+    name = "WxH"
+
+    def convert(self, value, param, ctx):
+        if isinstance(value, tuple):
+            return value
+        try:
+            w, h = (int(x) for x in value.lower().split("x"))
+        except ValueError:
+            self.fail(f"{value!r}: expected WxH, e.g. 320x96", param, ctx)
+        return w, h
+
+
 class Scale(click.ParamType):
     """A resize factor in (0, 4], or `auto`."""
 

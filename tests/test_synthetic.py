@@ -313,3 +313,27 @@ def test_floors_add_a_ground_plane_to_some_flying_training_scenes_and_leave_ever
     assert not np.array_equal(p["disparity"], make_pair("sceneflow", 21, 0, (384, 192))["disparity"])
     with pytest.raises(ValueError, match="floors"):
         generate("kitti2015", tmp_path / "k", pairs=1, size=(96, 64), floors=0.5)
+
+
+def test_data_synth_writes_the_world_generate_writes_and_refuses_bad_options_without_writing(tmp_path):
+    """`orchestrate data synth` is `generate` with the same arguments (byte for byte); a bad option is one line,
+    exit 2, and nothing on disk."""
+    from click.testing import CliRunner
+
+    from orchestrator.cli import main
+
+    args = ["data", "synth", "sceneflow", str(tmp_path / "cli"), "--pairs", "6", "--seed", "5", "--size", "96x64"]
+    result = CliRunner().invoke(main, [*args, "--test-pairs", "3", "--floors", "0.5"])
+    assert result.exit_code == 0, result.output
+    direct = generate("sceneflow", tmp_path / "direct", pairs=6, seed=5, size=(96, 64), test_pairs=3, floors=0.5)
+    assert tree_hashes(tmp_path / "cli") == tree_hashes(Path(direct["root"]))
+    for bad, message in (
+        (["kitti2015", "--floors", "0.5"], "floors must be in [0, 1] and only for sceneflow worlds"),
+        (["sceneflow", "--size", "96by64"], "'96by64': expected WxH"),
+        (["sceneflow", "--size", "16x16"], "size must be at least 32x32"),
+        (["sceneflow", "--floors", "2"], "2"),
+    ):
+        out = tmp_path / "bad"
+        result = CliRunner().invoke(main, ["data", "synth", bad[0], str(out), *bad[1:]])
+        assert result.exit_code == 2 and message in result.output and "Traceback" not in result.output, result.output
+        assert not out.exists()
