@@ -20,15 +20,22 @@ def _headline_order(name: str) -> tuple[int, str]:
 
 
 def rows_for(pipelines, workspace, overrides=(), seeds=()) -> tuple[list[dict], list[str]]:
-    """One row per pipeline file: the runs of the file as it reads now (with `overrides`, the variant `run
-    --set` ran), found by stage key, for `seeds` or else every seed it ran with here."""
+    """One row per pipeline file. Plain: each seed's last run, its seed listed under `other_variant` where that
+    run's stage keys are not the file's as it reads now (a `run --set`, or the file edited since). With
+    `overrides`/`seeds` (as given to `run`): that variant's runs only, found by stage key."""
     from .spec import load_pipeline, load_pipelines
 
     ws = Workspace(workspace_path(workspace))
     rows, metric_names = [], []
     for path in pipelines:
         spec = load_pipeline(path, overrides)
-        found = _runs(ws, load_pipelines([path], overrides, seeds or _seeds_run(ws, spec)))
+        other: list[int] = []
+        if overrides or seeds:
+            found = _runs(ws, load_pipelines([path], overrides, seeds or _seeds_run(ws, spec)))
+        else:
+            records = [r for r in ws.pipeline_records(spec.name) if r.finished] if ws.exists else []
+            found = [(r.seed, r.metrics or {}) for r in records]
+            other = [r.seed for r in records if not _same_run(r, _keys(spec.with_seed(r.seed)))]
         by_seed: dict[str, dict[int, float]] = {}
         for seed, metrics in found:
             for k, v in metrics.items():
@@ -40,6 +47,7 @@ def rows_for(pipelines, workspace, overrides=(), seeds=()) -> tuple[list[dict], 
         rows.append({
             "schedule": spec.schedule, "pipeline": spec.name, "model": spec.model_label,
             "seeds": sorted(seed for seed, _ in found), "values": values, "by_seed": by_seed,
+            "other_variant": other,
         })  # fmt: skip
     return rows, sorted(metric_names, key=_headline_order)
 
@@ -51,13 +59,10 @@ def _seeds_run(ws: Workspace, spec) -> list[int]:
 
 
 def _runs(ws: Workspace, specs) -> list[tuple[int, dict[str, float]]]:
-    """(seed, final metrics) of each spec whose evaluations are done here under its own stage keys: a run of
-    an older version of the file is not one of its runs. A pipeline record holds only a seed's last run, so a
+    """(seed, final metrics) of each spec whose evaluations are done here under its own stage keys. A pipeline
+    record holds only a seed's last run, so a
     variant run before another is read from its evaluate stages' records (without compute figures: those
     belong to a pipeline run)."""
-    from . import __version__
-    from .data import Datasets
-    from .graph import stage_keys
     from .records import PipelineRecord, StageEntry, StageState
     from .runner import final_metrics
 
@@ -65,11 +70,9 @@ def _runs(ws: Workspace, specs) -> list[tuple[int, dict[str, float]]]:
     if not ws.exists:
         return out
     for spec in specs:
-        keys = stage_keys(spec, Datasets(None).identity_or_none, __version__)
+        keys = _keys(spec)
         record = ws.pipeline_record(spec.name, spec.seed)
-        # a key unknown here (real data absent on this machine) cannot tell the run apart: trust the record
-        same = record is not None and record.keys.keys() == keys.keys()
-        if same and record.finished and all(k is None or record.keys[n] == k for n, k in keys.items()):
+        if record is not None and record.finished and _same_run(record, keys):
             out.append((spec.seed, record.metrics or {}))
             continue
         evals = [n for n, st in spec.stages.items() if st.kind == "evaluate"]
@@ -79,6 +82,19 @@ def _runs(ws: Workspace, specs) -> list[tuple[int, dict[str, float]]]:
             metrics = final_metrics(spec, PipelineRecord(stages=entries))
             out.append((spec.seed, {k: v for k, v in metrics.items() if k not in ("compute_s", "saved_by_reuse_s")}))
     return out
+
+
+def _keys(spec) -> dict[str, str | None]:
+    from . import __version__
+    from .data import Datasets
+    from .graph import stage_keys
+
+    return stage_keys(spec, Datasets(None).identity_or_none, __version__)
+
+
+def _same_run(record, keys: dict[str, str | None]) -> bool:
+    """The record ran these stage keys (a key unknown here, real data absent, cannot tell: trusted)."""
+    return record.keys.keys() == keys.keys() and all(k is None or record.keys[n] == k for n, k in keys.items())
 
 
 def _stage_record(ws: Workspace, key: str):
@@ -124,7 +140,8 @@ def compare_table(pipelines, workspace, metrics, fmt: str, baseline: str | None 
     if fmt == "json":
         out = []
         for r in rows:
-            entry = {"schedule": r["schedule"], "pipeline": r["pipeline"], "model": r["model"], "seeds": r["seeds"]}
+            entry = {"schedule": r["schedule"], "pipeline": r["pipeline"], "model": r["model"], "seeds": r["seeds"],
+                     "other_variant": r["other_variant"]}  # fmt: skip
             for k in [*names, "compute_s", "saved_by_reuse_s"]:
                 mean, std = _mean_std(r["values"].get(k, []))
                 seeds = r["by_seed"].get(k, {})  # each seed's value, for a user's own statistics
@@ -164,7 +181,12 @@ def compare_table(pipelines, workspace, metrics, fmt: str, baseline: str | None 
         return "\n".join(lines) + f"\n\n{footer}"
 
     missing = [r["pipeline"] for r in rows if not r["seeds"]]
-    note = f"\n(no finished run of the file as it reads now for: {', '.join(missing)})" if missing else ""
+    note = f"\n(no finished run yet for: {', '.join(missing)})" if missing else ""
+    for r in rows:
+        if r["other_variant"]:
+            seeds = ", ".join(map(str, r["other_variant"]))
+            note += (f"\n({r['pipeline']}: the runs of seed {seeds} are of another variant of the file, run with"
+                     " --set or before an edit: give compare the same --set to pick a variant)")  # fmt: skip
     return table([header, *body]) + f"\n{footer}" + note
 
 

@@ -252,7 +252,7 @@ def test_compare_baseline_pairs_the_seeds(tmp_path):
 
 def test_compare_shows_the_runs_of_the_file_as_it_reads_and_of_each_set_variant(tmp_path):
     """The pipeline record keeps a seed's last run only: `compare --set` still finds an earlier variant by its
-    evaluate stage's key, and a run of what the file said before an edit is not shown as the file's."""
+    evaluate stage's key, and plain `compare` flags a last run that is not of the file as it reads now."""
     from orchestrator import __version__
     from orchestrator.data import Datasets
     from orchestrator.graph import stage_keys
@@ -286,14 +286,15 @@ def test_compare_shows_the_runs_of_the_file_as_it_reads_and_of_each_set_variant(
     mine = compare("--set", variant[0])
     assert mine["eval/epe"]["by_seed"] == {"0": 3.0, "1": 5.0} and mine["compute_s"]["n"] == 0
     assert compare("--set", variant[0], "--seed", "1")["eval/epe"]["by_seed"] == {"1": 5.0}
-    # neither run is of a variant nobody ran, nor of the file once its k stage is edited
-    assert compare("--set", "stages.k.iterations_per_round=9")["seeds"] == []
+    assert plain["other_variant"] == [] and compare("--set", "stages.k.iterations_per_round=9")["seeds"] == []
+    # Plain `compare` shows each seed's last run, and says so when that run is not of the file as it reads now.
     edited = tmp_path / "edited"
     shutil.copytree(SMOKE_SF_K.parents[1], edited)
     path = edited / "smoke" / "sf_k.yaml"
     path.write_text(path.read_text().replace("iterations_per_round: 3", "iterations_per_round: 4"))
     table = CliRunner().invoke(main, ["compare", str(path), "-w", str(ws.root)]).output
-    assert "(no finished run of the file as it reads now for: smoke_sf_k)" in table
+    assert "(smoke_sf_k: the runs of seed 0, 1 are of another variant of the file" in table, table
+    assert "(smoke_sf_k:" not in CliRunner().invoke(main, ["compare", str(SMOKE_SF_K), "-w", str(ws.root)]).output
 
 
 def test_cli_evaluate_scores_a_checkpoint_and_writes_what_was_asked(tmp_path, sf_root):
