@@ -23,7 +23,7 @@ def rows_for(pipelines, workspace, overrides=(), seeds=()) -> tuple[list[dict], 
     """One row per pipeline file. Plain: each seed's last run, its seed listed under `other_variant` where that
     run's stage keys are not the file's as it reads now (a `run --set`, or the file edited since). With
     `overrides`/`seeds` (as given to `run`): that variant's runs only, found by stage key."""
-    from .spec import load_pipeline, load_pipelines
+    from .spec import load_pipeline
 
     ws = Workspace(workspace_path(workspace))
     rows, metric_names = [], []
@@ -31,7 +31,7 @@ def rows_for(pipelines, workspace, overrides=(), seeds=()) -> tuple[list[dict], 
         spec = load_pipeline(path, overrides)
         other: list[int] = []
         if overrides or seeds:
-            found = _runs(ws, load_pipelines([path], overrides, seeds or _seeds_run(ws, spec)))
+            found = _runs(ws, [spec.with_seed(s) for s in seeds or _seeds_run(ws, spec)])
         else:
             records = [r for r in ws.pipeline_records(spec.name) if r.finished] if ws.exists else []
             found = [(r.seed, r.metrics or {}) for r in records]
@@ -60,9 +60,8 @@ def _seeds_run(ws: Workspace, spec) -> list[int]:
 
 def _runs(ws: Workspace, specs) -> list[tuple[int, dict[str, float]]]:
     """(seed, final metrics) of each spec whose evaluations are done here under its own stage keys. A pipeline
-    record holds only a seed's last run, so a
-    variant run before another is read from its evaluate stages' records (without compute figures: those
-    belong to a pipeline run)."""
+    record holds only a seed's last run, so a variant run before another is read from its evaluate stages'
+    records (without compute figures: those belong to a pipeline run)."""
     from .records import PipelineRecord, StageEntry, StageState
     from .runner import final_metrics
 

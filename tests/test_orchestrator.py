@@ -206,26 +206,31 @@ def test_plan_of_several_pipelines_shows_what_they_share(tmp_path):
     assert not ws.exists()
 
 
-def test_compare_baseline_pairs_the_seeds(tmp_path):
-    """Δ is computed seed by seed over the seeds both pipelines ran (hand-computed here), not from the means."""
+def keys_of(path: Path, seed: int, overrides=()) -> dict[str, str | None]:
+    """The stage keys `run path --seed seed --set ...` would use (for records written by hand)."""
     from orchestrator import __version__
     from orchestrator.data import Datasets
     from orchestrator.graph import stage_keys
-    from orchestrator.records import PipelineRecord, RunStatus
     from orchestrator.spec import load_pipeline
+
+    spec = load_pipeline(path, overrides).with_seed(seed)
+    return stage_keys(spec, Datasets(None).identity_or_none, __version__)
+
+
+def test_compare_baseline_pairs_the_seeds(tmp_path):
+    """Δ is computed seed by seed over the seeds both pipelines ran (hand-computed here), not from the means."""
+    from orchestrator.records import PipelineRecord, RunStatus
     from orchestrator.store import Workspace
 
     ws = Workspace(tmp_path / "w").create()
     base = {0: 10.0, 1: 14.0, 2: 12.0}
     other = {0: 9.0, 1: 13.5, 3: 1.0}  # seed 3 has no partner; seed 2 is missing here
-    for path, values in ((SMOKE_SF_K, base), (SMOKE_SF_DS_K, other)):
+    for name, path, values in (("smoke_sf_k", SMOKE_SF_K, base), ("smoke_sf_ds_k", SMOKE_SF_DS_K, other)):
         for seed, v in values.items():
-            spec = load_pipeline(path).with_seed(seed)
-            keys = stage_keys(spec, Datasets(None).identity_or_none, __version__)
-            saved = 2.5 if spec.name == "smoke_sf_ds_k" else 0.0
+            saved = 2.5 if name == "smoke_sf_ds_k" else 0.0
             metrics = {"eval/epe": v, "compute_s": 10.0, "saved_by_reuse_s": saved}
-            record = PipelineRecord(status=RunStatus.FINISHED, seed=seed, keys=keys, metrics=metrics)
-            ws.write_pipeline_record(spec.name, seed, record)
+            record = PipelineRecord(status=RunStatus.FINISHED, seed=seed, keys=keys_of(path, seed), metrics=metrics)
+            ws.write_pipeline_record(name, seed, record)
     args = ["compare", str(SMOKE_SF_K), str(SMOKE_SF_DS_K), "--workspace", str(ws.root), "--metric", "eval/epe"]
     data = json.loads(CliRunner().invoke(main, [*args, "--baseline", str(SMOKE_SF_K), "--format", "json"]).output)
     delta = {d["pipeline"]: d["delta"] for d in data}
@@ -253,26 +258,17 @@ def test_compare_baseline_pairs_the_seeds(tmp_path):
 def test_compare_shows_the_runs_of_the_file_as_it_reads_and_of_each_set_variant(tmp_path):
     """The pipeline record keeps a seed's last run only: `compare --set` still finds an earlier variant by its
     evaluate stage's key, and plain `compare` flags a last run that is not of the file as it reads now."""
-    from orchestrator import __version__
-    from orchestrator.data import Datasets
-    from orchestrator.graph import stage_keys
     from orchestrator.records import PipelineRecord, RunStatus, StageRecord
-    from orchestrator.spec import load_pipeline
     from orchestrator.store import Workspace
 
     ws = Workspace(tmp_path / "w").create()
     variant = ("stages.k.iterations_per_round=5",)
-
-    def keys_of(overrides, seed):
-        spec = load_pipeline(SMOKE_SF_K, overrides).with_seed(seed)
-        return stage_keys(spec, Datasets(None).identity_or_none, __version__)
-
     for seed, epe in ((0, 3.0), (1, 5.0)):  # the variant ran first: only its stage records remain
-        key = keys_of(variant, seed)["k_val"]
+        key = keys_of(SMOKE_SF_K, seed, variant)["k_val"]
         ws.stage(key).write_record(StageRecord(key=key, kind="evaluate", metrics={"epe": epe}))
     for seed, epe in ((0, 4.0), (1, 6.0)):  # then the file as it reads: its runs are the pipeline records
         metrics = {"eval/epe": epe, "compute_s": 7.0, "saved_by_reuse_s": 0.0}
-        record = PipelineRecord(status=RunStatus.FINISHED, seed=seed, keys=keys_of((), seed), metrics=metrics)
+        record = PipelineRecord(status=RunStatus.FINISHED, seed=seed, keys=keys_of(SMOKE_SF_K, seed), metrics=metrics)
         ws.write_pipeline_record("smoke_sf_k", seed, record)
 
     def compare(*extra):
