@@ -57,7 +57,9 @@ def run_one(arch: str, workspace: Path, overrides: list[str], keep: bool = False
          **{k.split("/")[1]: v.get(step) for k, v in history.items() if k != "val/seconds" and v}}
         for step in sorted(history["val/epe"])
     ]  # fmt: skip
-    return {"arch": arch, "wall_s": wall, "curve": curve, "final": final["metrics"], "log_tail": proc.stdout[-2000:]}
+    refined = by_stage.get("sf_test_refined", {}).get("metrics") or {}
+    return {"arch": arch, "wall_s": wall, "curve": curve, "final": final["metrics"], "refined": refined,
+            "log_tail": proc.stdout[-2000:]}  # fmt: skip
 
 
 def log_to_mlflow(results: list[dict], workspace: Path) -> None:
@@ -104,8 +106,9 @@ def markdown(results: list[dict], command: str, figure_path: Path) -> str:
         f"**Time to accuracy** ({time.strftime('%Y-%m-%d %H:%M')}, {machine()}, `{command}`): "
         "`pipelines/bench/time_to_accuracy.yaml` on a fresh workspace each (world generation included in the wall).",
         "",
-        "| model | wall s | final test EPE | D1-all % | bad-2 % | mask AUC | targets met |",
-        "|---|---|---|---|---|---|---|",
+        "| model | wall s | final test EPE | D1-all % | bad-2 % | mask AUC | targets met | refined (`refine: 7`): "
+        "EPE / D1-all / bad-2 |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
         f = r["final"]
@@ -113,10 +116,11 @@ def markdown(results: list[dict], command: str, figure_path: Path) -> str:
         if r["arch"] == "esnet_m":
             met.append(f.get("mask_auc", 0) >= TARGETS["mask_auc"])
         auc = f"{f['mask_auc']:.3f}" if "mask_auc" in f else "-"
-        nan = float("nan")
+        nan, g = float("nan"), r.get("refined") or {}
+        refined = f"{g['epe']:.3f} / {g['d1_all']:.2f} / {g['bad2']:.2f}" if g else "-"
         lines.append(
             f"| {r['arch']} | {r['wall_s']:.0f} | {f.get('epe', nan):.3f} | {f.get('d1_all', nan):.2f} "
-            f"| {f.get('bad2', nan):.2f} | {auc} | {'yes' if all(met) else 'no'} |"
+            f"| {f.get('bad2', nan):.2f} | {auc} | {'yes' if all(met) else 'no'} | {refined} |"
         )
     lines += ["", "Learning curve (validation on the 16 test pairs during training):", ""]
     lines += ["| model | iteration | train s | EPE | D1-all % | bad-2 % | mask AUC |", "|---|---|---|---|---|---|---|"]

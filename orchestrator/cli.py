@@ -20,7 +20,7 @@ from orchestrator import __version__
 from orchestrator.records import StageState
 
 from .console import table
-from .options import Size, device_option, scale_option, seed_option, set_option
+from .options import Size, device_option, refine_option, scale_option, seed_option, set_option
 from .spec import load_pipelines
 
 EXIT_FAILED, EXIT_BAD_INPUT, EXIT_BUSY, EXIT_STOPPED = 1, 2, 3, 130
@@ -308,11 +308,12 @@ def compare(pipelines, workspace, metrics, fmt, baseline, overrides, seeds):
               help="One PNG per pair: prediction, truth, error; esnet_m's learned vs true occlusion.")  # fmt: skip
 @click.option("--max-pairs", type=click.IntRange(1), default=None)
 @scale_option("1")
+@refine_option
 @device_option
 @handles_errors
 def evaluate(
     checkpoint, method, data, protocol, json_out, save_predictions, prediction_format, visualize, max_pairs, scale,
-    device,
+    refine, device,
 ):  # fmt: skip
     """Score a checkpoint (or, with --method sgbm, OpenCV's StereoSGBM) on a dataset with the KITTI devkit metrics
     (pooled over pairs), or with --protocol authors as the authors' code scores it."""
@@ -324,9 +325,8 @@ def evaluate(
         _fail(EXIT_BAD_INPUT, "--method sgbm runs OpenCV's StereoSGBM, which takes no --checkpoint (remove it)")
     if method == "network":
         _check_device(device)
-    report = evaluate_checkpoint(
-        checkpoint, data, save_predictions, max_pairs, visualize, method, protocol, device, prediction_format, scale
-    )
+    report = evaluate_checkpoint(checkpoint, data, save_predictions, max_pairs, visualize, method, protocol, device,
+                                 prediction_format, scale, refine)  # fmt: skip
     for k, v in report["metrics"].items():
         click.echo(f"{k:>24}  {v:.4f}")
     if json_out:
@@ -340,14 +340,15 @@ def evaluate(
 @click.option("--out", required=True, type=click.Path(dir_okay=False, path_type=Path),
               help=".pfm (float32) or .png (uint16, disparity x 256, KITTI's encoding).")  # fmt: skip
 @scale_option("auto")
+@refine_option
 @device_option
 @handles_errors
-def predict(checkpoint, left, right, out, scale, device):
+def predict(checkpoint, left, right, out, scale, refine, device):
     """Predict the disparity of one stereo pair (any size)."""
     from .evaluate import predict_pair
 
     _check_device(device)
-    d, factor = predict_pair(checkpoint, left, right, out, device, scale)
+    d, factor = predict_pair(checkpoint, left, right, out, device, scale, refine)
     click.echo(f"{out}: {d.shape[1]}x{d.shape[0]}, disparity {d.min():.2f}..{d.max():.2f} px (scale {factor:.3g})")
 
 

@@ -14,7 +14,8 @@ from esnet.metrics import DisparityMetrics
 from esnet.models import auto_scale, load_model, predict
 from esnet.progress import Progress
 from esnet.protocols import AUTHORS_KINDS, AuthorsMetrics
-from stages.evaluation import predictions, score, sgbm_predictions, visualize_pair
+from esnet.refine import weighted_median
+from stages.evaluation import predictions, refined, score, sgbm_predictions, visualize_pair
 
 
 def parse_data(text: str) -> tuple[str, Path, str | None]:
@@ -73,12 +74,14 @@ def evaluate_checkpoint(
     device: str = "cpu",
     prediction_format: str = "pfm",
     scale: float | str = 1.0,
+    refine: int = 0,
 ) -> dict:
     """Devkit metrics of `checkpoint` on `data`, or (method `sgbm`, no checkpoint) of OpenCV's StereoSGBM with
     esnet.classical's reference parameters; `protocol: authors` scores as the authors' code does (per pair: the
     pair as a batch of one). The network runs on `device` (`auto`, `cpu`, `cuda`); `--save-predictions` files
     are `prediction_format` (`pfm`, or `kitti`: the submission layout `disp_0/NNNNNN_10.png`). `scale`: the views'
-    resize factor for the network, or "auto" (esnet.models.predict); the scores are at the pairs' own size."""
+    resize factor for the network, or "auto" (esnet.models.predict); the scores are at the pairs' own size.
+    `refine`: the radius of the guided weighted median on each prediction (esnet.refine; 0: none)."""
     if prediction_format not in PREDICTION_FORMATS:
         raise ValueError(f"--format {prediction_format!r}: expected one of {', '.join(PREDICTION_FORMATS)}")
     if scale != 1.0 and (method == "sgbm" or protocol == "authors"):
@@ -96,6 +99,8 @@ def evaluate_checkpoint(
         if scale == "auto" and model.reference_disparity is None:
             raise DataError(f"{checkpoint}: records no training disparity range for --scale auto; give a factor")
         produced = predictions(model, dataset, dev, max_pairs, protocol, scale)
+    if refine:
+        produced = refined(produced, refine)
     pairs, results = [], []
     total = len(dataset) if max_pairs is None else min(max_pairs, len(dataset))
     with Progress(total, f"evaluating {kind}", unit="pair") as bar:
@@ -123,20 +128,30 @@ def evaluate_checkpoint(
 
 
 def predict_pair(
-    checkpoint: Path, left: Path, right: Path, out: Path, device: str = "cpu", scale: float | str = "auto"
+    checkpoint: Path,
+    left: Path,
+    right: Path,
+    out: Path,
+    device: str = "cpu",
+    scale: float | str = "auto",
+    refine: int = 0,
 ) -> tuple[np.ndarray, float]:
     """The disparity of one pair, written to `out`, and the resize factor used. `scale` "auto" falls back to the
-    native size for a checkpoint that records no training disparity range."""
+    native size for a checkpoint that records no training disparity range; `refine` as in evaluate_checkpoint."""
     dev = resolve_device(device)
     retain_freed_memory()
     model = load_model(checkpoint, map_location=dev)
-    lt, rt = (torch.from_numpy(normalize(read_image(p))).permute(2, 0, 1)[None] for p in (left, right))
+    views = [read_image(p) for p in (left, right)]
+    lt, rt = (torch.from_numpy(normalize(v)).permute(2, 0, 1)[None] for v in views)
     if lt.shape != rt.shape:
         raise DataError(f"{left} is {tuple(lt.shape[-2:])} but {right} is {tuple(rt.shape[-2:])}: sizes must match")
     lt, rt = lt.float().to(dev), rt.float().to(dev)
     if scale == "auto":
         scale = 1.0 if model.reference_disparity is None else auto_scale(model, lt, rt)
-    d = predict(model, lt, rt, scale).disparity[0, 0].float().cpu().numpy()
+    d = predict(model, lt, rt, scale).disparity[0, 0].float().cpu()
+    if refine:
+        d = weighted_median(d, torch.from_numpy(views[0]).float() / 255, max(1, round(refine / scale)))
+    d = d.numpy()
     if out.suffix.lower() == ".png":
         write_disparity_png(out, d)
     else:

@@ -16,6 +16,7 @@ from esnet.data import EvalTransform, normalize, write_image
 from esnet.metrics import DisparityMetrics, occlusion_mask_quality
 from esnet.models import auto_scale, predict
 from esnet.protocols import AUTHORS_BATCH, AuthorsMetrics, authors_geometry
+from esnet.refine import weighted_median
 from esnet.visualize import colorize_disparity, error_map, gray, panel
 
 
@@ -67,6 +68,15 @@ def predictions(
             disparity, vis = pred.disparity, pred.visibility
         vis = None if vis is None else vis[0, 0].float().cpu().numpy()
         yield PairResult(raw, disparity[0, 0].float().cpu().numpy(), vis, 1.0 if protocol == "authors" else factor)
+
+
+def refined(results: Iterator[PairResult], radius: int) -> Iterator[PairResult]:
+    """Each result's disparity through the left-image-guided weighted median (esnet.refine), its `radius` in px of
+    the views the network saw: a pair predicted at a factor f is filtered at its own size with radius / f."""
+    for r in results:
+        left = torch.from_numpy(r.sample["left"]).float() / 255
+        d = weighted_median(torch.from_numpy(r.disparity), left, max(1, round(radius / r.scale)))
+        yield PairResult(r.sample, d.numpy(), r.visibility, r.scale)
 
 
 def sgbm_predictions(dataset, params=None, max_pairs: int | None = None) -> Iterator[PairResult]:

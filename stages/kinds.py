@@ -15,7 +15,7 @@ from esnet.progress import Progress
 
 from .base import StageContext, StageResult, StageStopped
 from .batches import WithProxies
-from .evaluation import predictions, score, sgbm_predictions, visualize_pair
+from .evaluation import predictions, refined, score, sgbm_predictions, visualize_pair
 from .kinds_config import (
     BenchmarkConfig,
     EvaluateConfig,
@@ -151,6 +151,8 @@ class Evaluate(_Kind):
                     " or give a factor, e.g. `scale: 0.5`"
                 )
             results = predictions(model, dataset, device, cfg.max_pairs, cfg.protocol, cfg.scale)
+        if cfg.refine:
+            results = refined(results, cfg.refine)
         folder = ctx.work_dir / "visualizations"
         factors: list[float] = []
         artifacts: list[Path] = []

@@ -276,6 +276,9 @@ class EvaluateConfig(_DataFields):
     # scored there). `auto`, per pair: the factor that brings the pair's disparities to the training range the
     # checkpoint records (esnet.models.auto_scale), for a camera unlike the training one's.
     scale: Annotated[float, Field(gt=0, le=4)] | Literal["auto"] = 1.0
+    # Ours: the prediction through a weighted median guided by the left view's colours (esnet.refine), over a
+    # (2 refine + 1)^2 window in px of the views the network saw; it sharpens blurred outlines. 0: off.
+    refine: Annotated[int, Field(ge=0, le=64)] = 0
 
     @model_validator(mode="after")
     def _sgbm_only_for_sgbm(self) -> EvaluateConfig:
@@ -297,6 +300,8 @@ class EvaluateConfig(_DataFields):
             del out["protocol"]
         if self.scale == 1.0:  # and those at the native size what they were before `scale`
             del out["scale"]
+        if not self.refine:  # and those unrefined what they were before `refine`
+            del out["refine"]
         return out
 
 

@@ -35,7 +35,8 @@ SMOKE = ROOT / "pipelines" / "smoke"
 # rounds in turn: the sf stages of the smoke pipelines, with explicit rounds, kept theirs; then the time-to-accuracy
 # world took `floors: 0.5`, and with `floors: 0` its keys are the ones before.)
 PINNED = {
-    "pipelines/bench/time_to_accuracy.yaml": {"sf": "01e585adad2ea5f0", "sf_test": "5745e86f4211b211"},
+    "pipelines/bench/time_to_accuracy.yaml": {"sf": "01e585adad2ea5f0", "sf_test": "5745e86f4211b211",
+                                              "sf_test_refined": "923c935adbdd0a54"},  # session 16: a new stage
     "pipelines/demo/ds_k.yaml": {"ds": "ef3302df25185952", "k": "467d7f74702fcaff", "k_val": "f37dcdc817d68136"},
     "pipelines/demo/ds_sf_k.yaml": {"ds": "ef3302df25185952", "sf": "de35f17a5c3d140e", "k": "77cfd689eb730c17",
                                     "k_val": "3be82a465c0cb61e"},
@@ -117,7 +118,11 @@ def test_existing_stage_keys_are_unchanged_and_stop_at_enters_a_key_only_when_se
     for path, keys in PINNED.items():
         assert stage_keys(load_pipeline(ROOT / path), plan_identity, "pinned") == keys, path
     no_floors = load_pipeline(ROOT / "pipelines/bench/time_to_accuracy.yaml", ["datasets.sf.synthetic.floors=0"])
-    assert stage_keys(no_floors, plan_identity, "pinned") == {"sf": "66febf35e140f0d3", "sf_test": "4a5bc203e8af2d97"}
+    no_floors_keys = stage_keys(no_floors, plan_identity, "pinned")
+    assert {k: no_floors_keys[k] for k in ("sf", "sf_test")} == {
+        "sf": "66febf35e140f0d3",
+        "sf_test": "4a5bc203e8af2d97",
+    }
     cut = load_pipeline(SMOKE / "sf_k.yaml", ["stages.sf.stop_at=5"])
     keys = stage_keys(cut, plan_identity, "pinned")
     assert keys["sf"] != PINNED["pipelines/smoke/sf_k.yaml"]["sf"]

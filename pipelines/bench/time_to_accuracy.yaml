@@ -18,3 +18,6 @@ datasets:
 stages:
   sf: {kind: train, data: "sf:train", val: "sf:test", preset: quick, iterations_per_round: 2500}
   sf_test: {kind: evaluate, from: sf, data: "sf:test", visualize: 4}
+  # The same predictions through the left-view-guided weighted median (esnet.refine): outlines sharpen
+  # (docs/benchmarks.md "Session 16": 2.56 -> 2.10 px on these pairs); `sf_test` stays the network's own figure.
+  sf_test_refined: {kind: evaluate, from: sf, data: "sf:test", visualize: 4, refine: 7}

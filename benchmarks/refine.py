@@ -1,0 +1,89 @@
+"""What the edge-sharpening refinement (esnet.refine.weighted_median) does to a checkpoint's predictions: the devkit
+scores of the same predictions unrefined and at each radius, the seconds per pair, and a picture.
+
+    python benchmarks/refine.py --checkpoint STAGE/final.pt --data KIND=ROOT[:SPLIT] [--radius 3 7 11 21]
+        [--scale 1|auto] [--max-pairs N] [--figure PATH --pair I] [--json F]
+
+The network runs once per pair; every radius filters the same predictions (guided by the left view), so the rows
+differ only by the filter. The radius is in px of the views the network saw (at `--scale auto` the filter runs at
+the pair's size with radius / factor), as `orchestrate evaluate --refine` takes it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from esnet.data import build_dataset
+from esnet.metrics import DisparityMetrics
+from esnet.models import load_model
+from esnet.visualize import colorize_disparity, error_map, panel
+from orchestrator.evaluate import parse_data
+from stages.evaluation import PairResult, predictions, refined
+
+
+def scores(results: list[PairResult]) -> dict[str, float]:
+    m = DisparityMetrics()
+    for r in results:
+        m.update(r.disparity, r.sample["disparity"], r.sample["valid"])
+    out = m.compute()
+    return {k: round(out[k], 3) for k in ("epe", "d1_all", "bad2")}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", required=True, type=Path)
+    p.add_argument("--data", required=True, metavar="KIND=ROOT[:SPLIT]")
+    p.add_argument("--radius", type=int, nargs="+", default=[3, 7, 11, 21])
+    p.add_argument("--scale", default="1")
+    p.add_argument("--max-pairs", type=int)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--figure", type=Path, help="prediction and error of --pair, unrefined and at each radius")
+    p.add_argument("--pair", type=int, default=0)
+    p.add_argument("--json", type=Path)
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    kind, root, split = parse_data(args.data)
+    dataset = build_dataset(kind, root, split)
+    model = load_model(args.checkpoint).eval()
+    scale = args.scale if args.scale == "auto" else float(args.scale)
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        raw = list(predictions(model, dataset, torch.device("cpu"), args.max_pairs, scale=scale))
+    rows = [{"radius": 0, **scores(raw), "s_per_pair": round((time.perf_counter() - t0) / len(raw), 3)}]
+    print(json.dumps(rows[-1]), flush=True)
+    by_radius = {0: raw}
+    for radius in args.radius:
+        t0 = time.perf_counter()
+        by_radius[radius] = list(refined(iter(raw), radius))
+        rows.append({"radius": radius, **scores(by_radius[radius]),
+                     "s_per_pair": round((time.perf_counter() - t0) / len(raw), 3)})  # fmt: skip
+        print(json.dumps(rows[-1]), flush=True)
+    if args.json:
+        args.json.write_text(json.dumps({"checkpoint": str(args.checkpoint), "data": args.data, "rows": rows}))
+    if args.figure:
+        gt = raw[args.pair].sample["disparity"]
+        valid = raw[args.pair].sample["valid"]
+        top = float(np.percentile(gt[valid], 99)) if valid.any() else None
+        columns = [panel([raw[args.pair].sample["left"], colorize_disparity(gt, top, valid)], ["left view", "truth"])]
+        for radius, results in by_radius.items():
+            d = results[args.pair].disparity
+            epe = float(np.abs(d - gt)[valid].mean())
+            name = "network" if radius == 0 else f"refine {radius}"
+            columns.append(
+                panel([colorize_disparity(d, top), error_map(d, gt, valid)], [f"{name}: {epe:.2f} px", "error"])
+            )
+        picture = np.concatenate(columns, axis=1)
+        args.figure.parent.mkdir(parents=True, exist_ok=True)
+        import cv2
+
+        cv2.imwrite(str(args.figure), cv2.cvtColor(picture, cv2.COLOR_RGB2BGR))
+
+
+if __name__ == "__main__":
+    main()

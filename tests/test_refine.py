@@ -1,0 +1,172 @@
+"""esnet.refine: the box mean, the colour guided filter and the guided weighted median, each against a slow
+per-pixel reference written here from the papers' definitions; then what a user relies on (blurred outlines come
+back sharp, a slanted surface stays where it is) and the `refine` option of the evaluate stage and the CLI."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from esnet.refine import box_mean, guided_filter, weighted_median
+
+
+def slow_box(x: np.ndarray, r: int) -> np.ndarray:
+    out = np.zeros_like(x)
+    h, w = x.shape[-2:]
+    for i in range(h):
+        for j in range(w):
+            out[..., i, j] = x[..., max(0, i - r) : i + r + 1, max(0, j - r) : j + r + 1].mean((-1, -2))
+    return out
+
+
+def slow_guided(image: np.ndarray, p: np.ndarray, r: int, eps: float) -> np.ndarray:
+    """He et al., eq. (5)-(8): per window (clipped to the image) the least-squares affine map from the colour to p,
+    then each pixel averages the maps of the windows that hold it. image (3, H, W), p (H, W), float64."""
+    _, h, w = image.shape
+    a, b = np.zeros((3, h, w)), np.zeros((h, w))
+    for i in range(h):
+        for j in range(w):
+            win = (slice(max(0, i - r), i + r + 1), slice(max(0, j - r), j + r + 1))
+            colours = image[(slice(None), *win)].reshape(3, -1)
+            values = p[win].ravel()
+            mu, mean_p = colours.mean(1), values.mean()
+            sigma = (colours - mu[:, None]) @ (colours - mu[:, None]).T / colours.shape[1]
+            cov = (colours - mu[:, None]) @ (values - mean_p) / colours.shape[1]
+            a[:, i, j] = np.linalg.solve(sigma + eps * np.eye(3), cov)
+            b[i, j] = mean_p - a[:, i, j] @ mu
+    return (slow_box(a, r) * image).sum(0) + slow_box(b, r)
+
+
+def test_box_mean_averages_the_window_clipped_to_the_image():
+    x = torch.rand(2, 3, 11, 14, dtype=torch.float64)
+    for r in (1, 3, 20):
+        assert torch.allclose(box_mean(x, r), torch.from_numpy(slow_box(x.numpy(), r)), atol=1e-12)
+
+
+def test_guided_filter_is_he_et_al_s_windowed_least_squares():
+    g = torch.Generator().manual_seed(0)
+    image, p = torch.rand(3, 9, 12, generator=g), torch.rand(2, 9, 12, generator=g)
+    ours = guided_filter(image, p, 2, 1e-2)
+    for k in range(2):
+        ref = slow_guided(image.double().numpy(), p[k].double().numpy(), 2, 1e-2)
+        assert np.abs(ours[k].numpy() - ref).max() < 1e-4
+
+
+def slow_weighted_median(d: np.ndarray, image: np.ndarray, r: int, eps: float) -> np.ndarray:
+    """The exact weighted median under the guided filter's kernel: the weight of pixel j at pixel i is the filter's
+    response at i to a unit impulse at j; the median is the smallest value whose cumulative weight (clipped to
+    [0, 1] and made non-decreasing, as the weights can be negative) reaches half."""
+    h, w = d.shape
+    kernel = np.stack([slow_guided(image, np.eye(h * w)[n].reshape(h, w), r, eps).ravel() for n in range(h * w)], 1)
+    values = np.unique(d)
+    below = d.ravel()[None, :] <= values[:, None]  # (values, pixels)
+    out = np.empty(h * w)
+    for i in range(h * w):
+        cdf = np.maximum.accumulate(np.clip(below @ kernel[i], 0, 1))
+        out[i] = values[np.argmax(cdf >= 0.5)]
+    return out.reshape(h, w)
+
+
+def test_weighted_median_is_the_exact_weighted_median_within_one_level_below():
+    """With the map's values on the levels (integers 0..11, 12 levels), the level found is the exact median; the
+    answer is interpolated from the level below it, so it lies within one level below the exact median."""
+    g = torch.Generator().manual_seed(1)
+    image = torch.rand(3, 7, 9, generator=g)
+    d = torch.randint(0, 12, (7, 9), generator=g).float()
+    d[0, 0], d[0, 1] = 0, 11
+    exact = slow_weighted_median(d.numpy(), image.double().numpy(), 2, 1e-2)
+    ours = weighted_median(d, image, 2, 1e-2, levels=12).numpy()
+    assert (ours <= exact + 1e-4).all() and (ours > exact - 1 - 1e-4).all()
+
+
+def edge_scene(h: int = 40, w: int = 80):
+    """A near square (disparity 30) on a far background (10), each its own colour with a little texture, and a
+    prediction blurred across the outline as a small network's is."""
+    g = np.random.default_rng(0)
+    truth = np.full((h, w), 10.0, np.float32)
+    truth[10:30, 25:55] = 30.0
+    image = np.where(truth[..., None] > 20, [0.8, 0.3, 0.2], [0.2, 0.4, 0.7]) + g.normal(0, 0.02, (h, w, 3))
+    blurred = truth.copy()
+    for axis in (0, 1):  # a 9-px moving average each way: a 4-px ramp on both sides of every edge
+        blurred = np.apply_along_axis(
+            lambda v: np.convolve(np.pad(v, 4, "edge"), np.ones(9) / 9, "valid"), axis, blurred
+        )
+    return truth, blurred.astype(np.float32), np.clip(image, 0, 1).astype(np.float32)
+
+
+def test_a_blurred_outline_comes_back_sharper():
+    """Radius 7 over a band 8 px wide: the error halves and a third of the 2-px outliers go; the rest need a window
+    wider than twice the band (the pixels nearest the outline see as many blurred neighbours as sharp ones)."""
+    truth, blurred, image = edge_scene()
+    out = weighted_median(torch.from_numpy(blurred), torch.from_numpy(image), radius=7).numpy()
+    before, after = np.abs(blurred - truth), np.abs(out - truth)
+    assert after.mean() < before.mean() / 1.8, (before.mean(), after.mean())
+    assert (after > 2).mean() < 0.75 * (before > 2).mean()
+    assert out.shape == truth.shape and out.dtype == np.float32
+
+
+def test_a_slanted_surface_keeps_its_disparities_on_average():
+    h, w = 48, 64
+    ramp = np.tile(np.linspace(5, 40, h, dtype=np.float32)[:, None], (1, w))  # a road: 0.75 px per row
+    image = np.random.default_rng(2).random((h, w, 3)).astype(np.float32)
+    out = weighted_median(torch.from_numpy(ramp), torch.from_numpy(image), radius=7).numpy()
+    error = np.abs(out - ramp)[8:-8, 8:-8]  # away from the borders, where a clipped window is one-sided
+    assert error.mean() < 0.35  # colour noise makes the weights random: a median of a third of a row's slope
+
+
+def test_weighted_median_rejects_an_image_of_another_size_and_keeps_a_constant_map():
+    with pytest.raises(ValueError, match=r"is not the \(3, H, W\) or \(H, W, 3\)"):
+        weighted_median(torch.zeros(10, 12), torch.zeros(3, 10, 11))
+    flat = torch.full((10, 12), 7.5)
+    assert torch.equal(weighted_median(flat, torch.rand(10, 12, 3)), flat)
+
+
+# ------------------------------------------------------------------------------------- the product's `refine`
+
+
+def test_refine_is_part_of_an_evaluate_stage_key_only_when_set():
+    from stages.kinds_config import EvaluateConfig
+
+    plain = EvaluateConfig(data="sf:test").key_fields()
+    assert "refine" not in plain
+    assert EvaluateConfig(data="sf:test", refine=7).key_fields()["refine"] == 7
+    with pytest.raises(ValueError):
+        EvaluateConfig(data="sf:test", refine=-1)
+
+
+@pytest.fixture(scope="module")
+def kitti_small(tmp_path_factory):
+    from esnet.data.synthetic import generate
+
+    root = tmp_path_factory.mktemp("k")
+    generate("kitti2015", root, pairs=4, seed=5, size=(256, 128), test_pairs=1)
+    return root
+
+
+def test_evaluate_refine_filters_each_prediction_with_esnet_refine(tmp_path, kitti_small):
+    """`orchestrate evaluate --refine`: the same pairs, each prediction through the filter (the saved files are
+    esnet.refine's output on the unrefined ones), and different scores."""
+    from click.testing import CliRunner
+
+    from esnet.data import build_dataset, read_pfm
+    from orchestrator.cli import main
+
+    runner = CliRunner()
+    data = f"kitti2015={kitti_small}:val"
+    for radius in ("0", "3"):
+        pred = tmp_path / f"pred{radius}"
+        args = ["evaluate", "--method", "sgbm", "--data", data, "--max-pairs", "2", "--refine", radius,
+                "--save-predictions", str(pred), "--json", str(tmp_path / f"r{radius}.json")]  # fmt: skip
+        result = runner.invoke(main, args)
+        assert result.exit_code == 0, result.output
+    sample = build_dataset("kitti2015", kitti_small, "val")[0]
+    raw, done = (read_pfm(tmp_path / f"pred{r}" / f"{sample['id']}.pfm") for r in ("0", "3"))
+    expected = weighted_median(torch.from_numpy(raw), torch.from_numpy(sample["left"]).float() / 255, 3).numpy()
+    assert np.allclose(done, expected, atol=1e-4) and not np.allclose(done, raw)
+    metrics = [json.loads((tmp_path / f"r{r}.json").read_text())["metrics"] for r in ("0", "3")]
+    assert metrics[0]["count"] == metrics[1]["count"] and metrics[0]["epe"] != metrics[1]["epe"]
+    bad = runner.invoke(main, ["evaluate", "--method", "sgbm", "--data", data, "--refine", "-2"])
+    assert bad.exit_code == 2 and "Traceback" not in bad.output
