@@ -308,7 +308,7 @@ def compare(pipelines, workspace, metrics, fmt, baseline, overrides, seeds):
               help="One PNG per pair: prediction, truth, error; esnet_m's learned vs true occlusion.")  # fmt: skip
 @click.option("--max-pairs", type=click.IntRange(1), default=None)
 @scale_option("1")
-@refine_option
+@refine_option(0)
 @device_option
 @handles_errors
 def evaluate(
@@ -340,7 +340,7 @@ def evaluate(
 @click.option("--out", required=True, type=click.Path(dir_okay=False, path_type=Path),
               help=".pfm (float32) or .png (uint16, disparity x 256, KITTI's encoding).")  # fmt: skip
 @scale_option("auto")
-@refine_option
+@refine_option(7)
 @device_option
 @handles_errors
 def predict(checkpoint, left, right, out, scale, refine, device):
@@ -349,7 +349,8 @@ def predict(checkpoint, left, right, out, scale, refine, device):
 
     _check_device(device)
     d, factor = predict_pair(checkpoint, left, right, out, device, scale, refine)
-    click.echo(f"{out}: {d.shape[1]}x{d.shape[0]}, disparity {d.min():.2f}..{d.max():.2f} px (scale {factor:.3g})")
+    click.echo(f"{out}: {d.shape[1]}x{d.shape[0]}, disparity {d.min():.2f}..{d.max():.2f} px"
+               f" (scale {factor:.3g}, refine {refine})")  # fmt: skip
 
 
 @main.command(name="export")

@@ -49,11 +49,12 @@ class Scale(click.ParamType):
         return factor
 
 
-refine_option = click.option(
-    "--refine", type=click.IntRange(0, 64), default=0, show_default=True, metavar="RADIUS",
-    help="Sharpen outlines: a weighted median guided by the left view's colours over a (2 RADIUS + 1)^2 window "
-         "(px of the views the network saw; 7 is the measured choice, docs/benchmarks.md). 0: off.",
-)  # fmt: skip
+def refine_option(default: int):
+    return click.option(
+        "--refine", type=click.IntRange(0, 64), default=default, show_default=True, metavar="RADIUS",
+        help="Sharpen outlines: a weighted median guided by the left view's colours over a (2 RADIUS + 1)^2 window "
+             "(px of the views the network saw; 7 is the measured choice, docs/benchmarks.md). 0: off.",
+    )  # fmt: skip
 
 
 def scale_option(default: str):

@@ -170,3 +170,28 @@ def test_evaluate_refine_filters_each_prediction_with_esnet_refine(tmp_path, kit
     assert metrics[0]["count"] == metrics[1]["count"] and metrics[0]["epe"] != metrics[1]["epe"]
     bad = runner.invoke(main, ["evaluate", "--method", "sgbm", "--data", data, "--refine", "-2"])
     assert bad.exit_code == 2 and "Traceback" not in bad.output
+
+
+def test_predict_refines_by_default_and_refine_0_gives_the_network_s_own_map(tmp_path, kitti_small):
+    from click.testing import CliRunner
+
+    from esnet.data import read_image, read_pfm
+    from esnet.models import build_model, save_model
+    from orchestrator.cli import main
+
+    torch.manual_seed(0)
+    ckpt = tmp_path / "m.pt"
+    save_model(build_model("esnet", width=0.0625), ckpt, stage="t", seed=0, steps=0)
+    left, right = (kitti_small / "training" / side / "000000_10.png" for side in ("image_2", "image_3"))
+    runner = CliRunner()
+    maps = {}
+    for args in ([], ["--refine", "0"]):
+        out = tmp_path / f"d{len(args)}.pfm"
+        result = runner.invoke(main, ["predict", "--checkpoint", str(ckpt), str(left), str(right), "--out", str(out),
+                                      "--scale", "1", *args])  # fmt: skip
+        assert result.exit_code == 0, result.output
+        maps[len(args)] = read_pfm(out)
+    assert result.output.strip().endswith("(scale 1, refine 0)")
+    guide = torch.from_numpy(read_image(left)).float() / 255
+    expected = weighted_median(torch.from_numpy(maps[2]), guide, 7).numpy()
+    assert np.allclose(maps[0], expected, atol=1e-4)
