@@ -28,6 +28,14 @@ def kitti_root(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def kitti_small(tmp_path_factory):
+    """Four synthetic KITTI pairs at 256x128 (one in the authors' validation split)."""
+    root = tmp_path_factory.mktemp("k")
+    generate("kitti2015", root, pairs=4, seed=5, size=(256, 128), test_pairs=1)
+    return root
+
+
+@pytest.fixture(scope="session")
 def store(tmp_path_factory):
     """A migrated MLflow store to start training workspaces from (migrating one takes ~5 s)."""
     from orchestrator.tracking import ensure_store

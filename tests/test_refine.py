@@ -137,15 +137,6 @@ def test_refine_is_part_of_an_evaluate_stage_key_only_when_set():
         EvaluateConfig(data="sf:test", refine=-1)
 
 
-@pytest.fixture(scope="module")
-def kitti_small(tmp_path_factory):
-    from esnet.data.synthetic import generate
-
-    root = tmp_path_factory.mktemp("k")
-    generate("kitti2015", root, pairs=4, seed=5, size=(256, 128), test_pairs=1)
-    return root
-
-
 def test_evaluate_refine_filters_each_prediction_with_esnet_refine(tmp_path, kitti_small):
     """`orchestrate evaluate --refine`: the same pairs, each prediction through the filter (the saved files are
     esnet.refine's output on the unrefined ones), and different scores."""

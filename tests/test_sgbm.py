@@ -13,7 +13,6 @@ import pytest
 from click.testing import CliRunner
 
 from esnet.classical import SGBMParams, effective_num_disparities, fill_holes, sgbm_disparity, sgbm_matches
-from esnet.data.synthetic import generate
 from orchestrator.cli import main
 from orchestrator.graph import plan_identity, stage_keys
 from orchestrator.spec import SpecError, load_pipeline
@@ -202,13 +201,6 @@ def test_sgbm_pipeline_runs_and_compare_shows_its_row(tmp_path):
     [parent] = [r for r in client.search_runs([exp.experiment_id]) if "mlflow.parentRunId" not in r.data.tags]
     assert (parent.data.tags["schedule"], parent.data.tags["model"]) == ("SGBM", "sgbm")
     assert parent.data.metrics["eval/epe"] == pytest.approx(metrics["eval/epe"])
-
-
-@pytest.fixture(scope="module")
-def kitti_small(tmp_path_factory):
-    root = tmp_path_factory.mktemp("k")
-    generate("kitti2015", root, pairs=4, seed=5, size=(256, 128), test_pairs=1)
-    return root
 
 
 def test_cli_evaluate_method_sgbm_prints_the_same_metrics_as_the_stage(tmp_path, kitti_small):
