@@ -141,6 +141,11 @@ class TrainConfig(_Optimisation):
         if self.preset is not None:  # what the preset resolves to: a change to a preset moves its stages' keys
             out["schedule"] = {"rounds": [r.model_dump(mode="json") for r in self.resolved_rounds()],
                                "lr": self.resolved_lr()}  # fmt: skip
+            # A value the preset gives anyway is the same training as leaving it out, so the same key (and reuse).
+            if self.lr == preset_lr(self.preset):
+                out["lr"] = None
+            if self.iterations_per_round is not None and self.resolved_rounds() == preset_rounds(self.preset):
+                out["iterations_per_round"] = None
         return out
 
     def resolved_rounds(self) -> list[Round]:

@@ -293,6 +293,22 @@ def test_a_change_inside_a_preset_moves_the_keys_of_its_stages(monkeypatch):
     assert "schedule" not in TrainConfig.model_validate(explicit).key_fields()  # its rounds are in the key already
 
 
+def test_a_value_a_preset_gives_anyway_keeps_the_key_of_leaving_it_out():
+    from stages.kinds_config import FinetuneConfig, TrainConfig
+    from stages.schedule import QUICK_ITERATIONS, preset_lr
+
+    for cls, preset in ((TrainConfig, "quick"), (FinetuneConfig, "kitti")):
+        plain = {"data": "k:train", "preset": preset}
+        key = cls.model_validate(plain).key_fields()
+        assert cls.model_validate({**plain, "lr": preset_lr(preset)}).key_fields() == key
+        assert cls.model_validate({**plain, "lr": preset_lr(preset) / 2}).key_fields() != key
+    quick = {"data": "sf:train", "preset": "quick"}
+    key = TrainConfig.model_validate(quick).key_fields()
+    same = TrainConfig.model_validate({**quick, "iterations_per_round": QUICK_ITERATIONS}).key_fields()
+    assert same == key
+    assert TrainConfig.model_validate({**quick, "iterations_per_round": QUICK_ITERATIONS + 1}).key_fields() != key
+
+
 def test_kept_samples_give_the_batches_of_fresh_reads_and_stay_within_their_budget(sf_root):
     """The decoded-sample cache (runtime.cache_mb): two epochs of batches equal, tensor for tensor, those read from
     disk every time; a kept sample is never changed by the transform; and no more is kept than the budget holds."""
