@@ -12,6 +12,7 @@ Beyond", ICCV 2013), so the cost does not grow with the window: O(levels) box fi
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 
 
 def box_mean(x: torch.Tensor, radius: int) -> torch.Tensor:
@@ -45,43 +46,67 @@ def _inverse3(m: torch.Tensor) -> torch.Tensor:
 
 class _Guide:
     """The per-pixel statistics of a (3, H, W) colour guide that every filtered map shares: window means and the
-    inverse of the regularised colour covariance."""
+    inverse of the regularised colour covariance. With `subsample` s > 1 they are those of the guide shrunk s
+    times (He and Sun's fast guided filter, 2015): the affine coefficients are fitted there, over windows of
+    radius / s, and brought back to full size before they meet the full-size guide, so edges stay sharp."""
 
-    def __init__(self, image: torch.Tensor, radius: int, eps: float) -> None:
-        self.image, self.radius = image, radius
-        self.mean = box_mean(image, radius)  # (3, H, W)
-        outer = (image[:, None] * image[None]).flatten(0, 1)
-        cov = box_mean(outer, radius).unflatten(0, (3, 3)) - self.mean[:, None] * self.mean[None]
+    def __init__(self, image: torch.Tensor, radius: int, eps: float, subsample: int = 1) -> None:
+        self.full, self.subsample = image, subsample
+        self.image = _shrink(image, subsample)
+        self.radius = max(1, round(radius / subsample))
+        self.mean = box_mean(self.image, self.radius)  # (3, h, w)
+        outer = (self.image[:, None] * self.image[None]).flatten(0, 1)
+        cov = box_mean(outer, self.radius).unflatten(0, (3, 3)) - self.mean[:, None] * self.mean[None]
         cov = cov + eps * torch.eye(3, dtype=image.dtype, device=image.device)[:, :, None, None]
-        self.inverse = _inverse3(cov)  # (3, 3, H, W)
+        self.inverse = _inverse3(cov)  # (3, 3, h, w)
 
     def filter(self, p: torch.Tensor) -> torch.Tensor:
         """Guided filter of maps ``p`` (L, H, W): per window the best affine function of the guide's colours."""
-        r, mean_i = self.radius, self.mean
+        r, mean_i, image = self.radius, self.mean, self.image
+        p = _shrink(p, self.subsample)
         mean_p = box_mean(p, r)
-        mean_ip = box_mean((self.image[None] * p[:, None]).flatten(0, 1), r).unflatten(0, (p.shape[0], 3))
-        cov_ip = mean_ip - mean_i[None] * mean_p[:, None]  # (L, 3, H, W)
+        mean_ip = box_mean((image[None] * p[:, None]).flatten(0, 1), r).unflatten(0, (p.shape[0], 3))
+        cov_ip = mean_ip - mean_i[None] * mean_p[:, None]  # (L, 3, h, w)
         inv = self.inverse
         a = torch.stack([sum(inv[i, j] * cov_ip[:, j] for j in range(3)) for i in range(3)], 1)
         b = mean_p - (a * mean_i[None]).sum(1)
-        return (box_mean(a, r) * self.image[None]).sum(1) + box_mean(b, r)
+        mean_a, mean_b = box_mean(a, r), box_mean(b, r)
+        if self.subsample > 1:
+            size = self.full.shape[-2:]
+            mean_a = F.interpolate(mean_a, size=size, mode="bilinear", align_corners=False)
+            mean_b = F.interpolate(mean_b[:, None], size=size, mode="bilinear", align_corners=False)[:, 0]
+        return (mean_a * self.full[None]).sum(1) + mean_b
 
 
-def guided_filter(image: torch.Tensor, p: torch.Tensor, radius: int, eps: float) -> torch.Tensor:
+def _shrink(x: torch.Tensor, s: int) -> torch.Tensor:
+    """(C, H, W) maps averaged over s x s blocks (the last ones partial), or `x` itself for s = 1."""
+    if s == 1:
+        return x
+    h, w = x.shape[-2:]
+    return F.interpolate(x[None], size=(-(-h // s), -(-w // s)), mode="area")[0]
+
+
+def guided_filter(image: torch.Tensor, p: torch.Tensor, radius: int, eps: float, subsample: int = 1) -> torch.Tensor:
     """He et al.'s colour guided filter of ``p`` (L, H, W) by ``image`` (3, H, W), windows clipped to the image.
 
     eps: the regulariser of the colour covariance, in the image's squared units (colours in [0, 1]: 1e-3 keeps
-    edges whose contrast is above about 0.03)."""
-    return _Guide(image.float(), radius, eps).filter(p.float())
+    edges whose contrast is above about 0.03). subsample: fit the filter on a guide shrunk this many times."""
+    return _Guide(image.float(), radius, eps, subsample).filter(p.float())
 
 
 def weighted_median(
-    disparity: torch.Tensor, image: torch.Tensor, radius: int = 7, eps: float = 1e-3, levels: int = 64
+    disparity: torch.Tensor,
+    image: torch.Tensor,
+    radius: int = 7,
+    eps: float = 1e-3,
+    levels: int = 64,
+    subsample: int | None = None,
 ) -> torch.Tensor:
     """The image-guided weighted median of a disparity map.
 
     disparity: (H, W), px. image: (3, H, W) or (H, W, 3), the left view, colours in [0, 1]. radius: the window's
-    half size in px. levels: at most this many evenly spaced disparity levels (1 px apart where the map's range
+    half size in px. subsample: fit the guided filter on a guide shrunk this many times (default radius // 4, at
+    least 1). levels: at most this many evenly spaced disparity levels (1 px apart where the map's range
     allows); the median is interpolated between two levels, so it is not quantised to them. Returns (H, W), px.
     """
     if image.ndim == 3 and image.shape[:2] == disparity.shape and image.shape[2] == 3:
@@ -97,7 +122,11 @@ def weighted_median(
     n = int(min(levels, max(2, int(hi - lo) + 2)))
     step = (hi - lo) / (n - 1)
     values = lo + step * torch.arange(n, device=d.device, dtype=torch.float32)
-    guide = _Guide(image.float().to(d.device), radius, eps)
+    # Windows of radius 8 or more are fitted on a guide shrunk radius // 4 times: s^2 less work, and within 0.02 px
+    # of the full fit where measured (docs/benchmarks.md, "Session 16").
+    if subsample is None:
+        subsample = max(1, radius // 4)
+    guide = _Guide(image.float().to(d.device), radius, eps, subsample)
     h, w = d.shape
     chunk = max(1, int(4e6 // (h * w)))  # a chunk's tensors stay about 50 MB each
     cdf = torch.cat([guide.filter((d[None] <= values[k : k + chunk, None, None]).float())

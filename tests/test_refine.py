@@ -117,6 +117,27 @@ def test_a_slanted_surface_keeps_its_disparities_on_average():
     assert error.mean() < 0.35  # colour noise makes the weights random: a median of a third of a row's slope
 
 
+def test_the_fast_guided_filter_on_a_shrunk_guide_stays_close_to_the_full_one():
+    """He and Sun's subsampling: on maps that vary over more than the subsampling step, the coefficients fitted on
+    a guide shrunk 2 or 3 times give nearly the full filter's output, at the full size."""
+    yy, xx = torch.meshgrid(torch.linspace(0, 1, 48), torch.linspace(0, 1, 64), indexing="ij")
+    image = torch.stack([xx, yy, (xx + yy) / 2]) * 0.8 + 0.1
+    p = torch.stack([torch.sin(6 * xx) * torch.cos(4 * yy), (xx > 0.5).float()])
+    full = guided_filter(image, p, 8, 1e-2)
+    for s in (2, 3):
+        fast = guided_filter(image, p, 8, 1e-2, subsample=s)
+        assert fast.shape == full.shape and (fast - full).abs().mean() < 0.02, s
+
+
+def test_wide_windows_subsample_and_still_sharpen():
+    truth, blurred, image = edge_scene()
+    d, guide = torch.from_numpy(blurred), torch.from_numpy(image)
+    auto = weighted_median(d, guide, radius=12).numpy()  # subsample 3 by default
+    full = weighted_median(d, guide, radius=12, subsample=1).numpy()
+    before, error_auto, error_full = (np.abs(x - truth).mean() for x in (blurred, auto, full))
+    assert error_full < before / 1.8 and error_auto <= 1.1 * error_full, (before, error_auto, error_full)
+
+
 def test_weighted_median_rejects_an_image_of_another_size_and_keeps_a_constant_map():
     with pytest.raises(ValueError, match=r"is not the \(3, H, W\) or \(H, W, 3\)"):
         weighted_median(torch.zeros(10, 12), torch.zeros(3, 10, 11))
