@@ -366,7 +366,8 @@ def test_the_orchestrator_knows_every_dataset_kind_of_esnet():
 @pytest.mark.slow
 def test_the_real_pairs_pipeline_scores_zero_shot_sgbm_and_adapted_side_by_side(tmp_path, store, one_thread):
     """pipelines/bench/real_pairs.yaml, shrunk by --set, on a folder with ground truth: the comparison its comment
-    gives is one row with the network before and after adaptation and SGBM, each scored on the same pairs."""
+    gives is one row with the network before and after adaptation (each also refined) and SGBM, each scored on
+    the same pairs."""
     truth = folder(tmp_path, disparity="pfm")
     ws = tmp_path / "ws"
     ws.mkdir()
@@ -379,7 +380,8 @@ def test_the_real_pairs_pipeline_scores_zero_shot_sgbm_and_adapted_side_by_side(
     sets = [a for s in small for a in ("--set", s)]
     run = invoke("run", pipeline, "--workspace", ws, *sets, env={"PAIRS_ROOT": str(truth)})
     assert run.exit_code == 0, run.output
-    names = [f"{stage}/{m}" for stage in ("real_zero", "real_adapted", "real_sgbm") for m in ("epe", "bad2")]
+    stages = ("real_zero", "real_adapted", "real_sgbm", "real_zero_refined", "real_adapted_refined")
+    names = [f"{stage}/{m}" for stage in stages for m in ("epe", "bad2")]
     args = ["compare", pipeline, "--workspace", ws, "--format", "json"]
     [row] = json.loads(invoke(*args, *[a for n in names for a in ("--metric", n)]).output)
     assert all(row[n]["n"] == 1 for n in names), row
