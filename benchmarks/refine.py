@@ -20,18 +20,14 @@ import numpy as np
 import torch
 
 from esnet.data import build_dataset
-from esnet.metrics import DisparityMetrics
 from esnet.models import load_model
 from esnet.visualize import colorize_disparity, error_map, panel
 from orchestrator.evaluate import parse_data
-from stages.evaluation import PairResult, predictions, refined
+from stages.evaluation import PairResult, predictions, refined, score
 
 
 def scores(results: list[PairResult]) -> dict[str, float]:
-    m = DisparityMetrics()
-    for r in results:
-        m.update(r.disparity, r.sample["disparity"], r.sample["valid"])
-    out = m.compute()
+    out = score(results)
     return {k: round(out[k], 3) for k in ("epe", "d1_all", "bad2")}
 
 

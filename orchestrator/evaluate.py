@@ -14,8 +14,7 @@ from esnet.metrics import DisparityMetrics
 from esnet.models import auto_scale, load_model, predict
 from esnet.progress import Progress
 from esnet.protocols import AUTHORS_KINDS, AuthorsMetrics
-from esnet.refine import weighted_median
-from stages.evaluation import predictions, refined, score, sgbm_predictions, visualize_pair
+from stages.evaluation import predictions, refined, score, sgbm_predictions, sharpen, visualize_pair
 
 
 def parse_data(text: str) -> tuple[str, Path, str | None]:
@@ -150,7 +149,7 @@ def predict_pair(
         scale = 1.0 if model.reference_disparity is None else auto_scale(model, lt, rt)
     d = predict(model, lt, rt, scale).disparity[0, 0].float().cpu()
     if refine:
-        d = weighted_median(d, torch.from_numpy(views[0]).float() / 255, max(1, round(refine / scale)))
+        d = sharpen(d, views[0], refine, scale)
     d = d.numpy()
     if out.suffix.lower() == ".png":
         write_disparity_png(out, d)

@@ -70,12 +70,17 @@ def predictions(
         yield PairResult(raw, disparity[0, 0].float().cpu().numpy(), vis, 1.0 if protocol == "authors" else factor)
 
 
+def sharpen(disparity: torch.Tensor, left: np.ndarray, radius: int, scale: float = 1.0) -> torch.Tensor:
+    """A (H, W) prediction through the weighted median guided by the uint8 (H, W, 3) left view (esnet.refine),
+    `radius` in px of the views the network saw: a pair predicted at a factor f is filtered at its own size with
+    radius / f."""
+    return weighted_median(disparity, torch.from_numpy(left).float() / 255, max(1, round(radius / scale)))
+
+
 def refined(results: Iterator[PairResult], radius: int) -> Iterator[PairResult]:
-    """Each result's disparity through the left-image-guided weighted median (esnet.refine), its `radius` in px of
-    the views the network saw: a pair predicted at a factor f is filtered at its own size with radius / f."""
+    """Each result's disparity through `sharpen`."""
     for r in results:
-        left = torch.from_numpy(r.sample["left"]).float() / 255
-        d = weighted_median(torch.from_numpy(r.disparity), left, max(1, round(radius / r.scale)))
+        d = sharpen(torch.from_numpy(r.disparity), r.sample["left"], radius, r.scale)
         yield PairResult(r.sample, d.numpy(), r.visibility, r.scale)
 
 
