@@ -1,12 +1,13 @@
-"""What the edge-sharpening refinement (esnet.refine.weighted_median) does to a checkpoint's predictions: the devkit
-scores of the same predictions unrefined and at each radius, the seconds per pair, and a picture.
+"""What the refinement of esnet.refine (the local match, then the guided weighted median) does to a checkpoint's
+predictions: the devkit scores of the same predictions unrefined and at each (match, radius), the seconds per pair,
+and a picture.
 
     python benchmarks/refine.py --checkpoint STAGE/final.pt --data KIND=ROOT[:SPLIT] [--radius 3 7 11 21]
-        [--scale 1|auto] [--max-pairs N] [--figure PATH --pair I] [--json F]
+        [--match 0 8] [--scale 1|auto] [--max-pairs N] [--figure PATH --pair I] [--json F]
 
-The network runs once per pair; every radius filters the same predictions (guided by the left view), so the rows
-differ only by the filter. The radius is in px of the views the network saw (at `--scale auto` the filter runs at
-the pair's size with radius / factor), as `orchestrate evaluate --refine` takes it.
+The network runs once per pair; every row refines the same predictions, so the rows differ only by the
+refinement. Radius and match are in px of the views the network saw (at `--scale auto` both run at the pair's size,
+divided by the factor), as `orchestrate evaluate --refine R --match M` takes them.
 """
 
 from __future__ import annotations
@@ -35,7 +36,8 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", required=True, type=Path)
     p.add_argument("--data", required=True, metavar="KIND=ROOT[:SPLIT]")
-    p.add_argument("--radius", type=int, nargs="+", default=[3, 7, 11, 21])
+    p.add_argument("--radius", type=int, nargs="+", default=[3, 7, 11, 21], help="0: the match alone")
+    p.add_argument("--match", type=int, nargs="+", default=[0], help="0: the median alone")
     p.add_argument("--scale", default="1")
     p.add_argument("--max-pairs", type=int)
     p.add_argument("--threads", type=int, default=2)
@@ -51,15 +53,18 @@ def main() -> None:
     t0 = time.perf_counter()
     with torch.no_grad():
         raw = list(predictions(model, dataset, torch.device("cpu"), args.max_pairs, scale=scale))
-    rows = [{"radius": 0, **scores(raw), "s_per_pair": round((time.perf_counter() - t0) / len(raw), 3)}]
+    rows = [{"match": 0, "radius": 0, **scores(raw), "s_per_pair": round((time.perf_counter() - t0) / len(raw), 3)}]
     print(json.dumps(rows[-1]), flush=True)
-    by_radius = {0: raw}
-    for radius in args.radius:
-        t0 = time.perf_counter()
-        by_radius[radius] = list(refined(iter(raw), radius))
-        rows.append({"radius": radius, **scores(by_radius[radius]),
-                     "s_per_pair": round((time.perf_counter() - t0) / len(raw), 3)})  # fmt: skip
-        print(json.dumps(rows[-1]), flush=True)
+    by_setting = {(0, 0): raw}
+    for match in args.match:
+        for radius in args.radius:
+            if (match, radius) in by_setting:
+                continue
+            t0 = time.perf_counter()
+            by_setting[match, radius] = list(refined(iter(raw), radius, match))
+            rows.append({"match": match, "radius": radius, **scores(by_setting[match, radius]),
+                         "s_per_pair": round((time.perf_counter() - t0) / len(raw), 3)})  # fmt: skip
+            print(json.dumps(rows[-1]), flush=True)
     if args.json:
         args.json.write_text(json.dumps({"checkpoint": str(args.checkpoint), "data": args.data, "rows": rows}))
     if args.figure:
@@ -67,10 +72,14 @@ def main() -> None:
         valid = raw[args.pair].sample["valid"]
         top = float(np.percentile(gt[valid], 99)) if valid.any() else None
         columns = [panel([raw[args.pair].sample["left"], colorize_disparity(gt, top, valid)], ["left view", "truth"])]
-        for radius, results in by_radius.items():
+        for (match, radius), results in by_setting.items():
             d = results[args.pair].disparity
             epe = float(np.abs(d - gt)[valid].mean())
-            name = "network" if radius == 0 else f"refine {radius}"
+            name = (
+                "network"
+                if radius == match == 0
+                else " ".join(f"{k} {v}" for k, v in (("match", match), ("refine", radius)) if v)
+            )
             columns.append(
                 panel([colorize_disparity(d, top), error_map(d, gt, valid)], [f"{name}: {epe:.2f} px", "error"])
             )

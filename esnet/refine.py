@@ -7,6 +7,12 @@ belongs to; on a surface without an edge it leaves the prediction as it is. The 
 guided filter (He, Sun and Tang, "Guided Image Filtering", 2010), and the median is read from the guided-filtered
 cumulative histogram of the disparities (Ma et al., "Constant Time Weighted Median Filtering for Stereo Matching and
 Beyond", ICCV 2013), so the cost does not grow with the window: O(levels) box filters per image.
+
+Inside a surface the network's answer is often a pixel or two off (its remaining 2-px outliers, docs/benchmarks.md
+"Session 17"), where the views themselves say exactly where the match is. `local_match` searches a few pixels
+around the prediction for the offset whose window of the right view, warped by the prediction plus that offset,
+correlates best with the left view's (zero-mean normalised cross-correlation, so a gain or an offset between the
+cameras does not matter), and keeps the prediction where the views are flat or disagree with every offset.
 """
 
 from __future__ import annotations
@@ -138,3 +144,79 @@ def weighted_median(
     below = torch.where(k > 0, cdf.gather(0, (k - 1).clamp(min=0)[None])[0], torch.zeros_like(above))
     frac = ((0.5 - below) / (above - below).clamp(min=1e-6)).clamp(0, 1)
     return torch.where(k > 0, values[k] - step + frac * step, values[0].expand_as(above))
+
+
+def shift_rows(image: torch.Tensor, disparity: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The right view brought onto the left one's pixels: ``out[y, x] = image[y, x - disparity[y, x]]``, linearly
+    interpolated along the row. image, disparity: (H, W). Returns the warped image and where its sample lies
+    inside the view (H, W) bool."""
+    h, w = image.shape
+    x = torch.arange(w, device=image.device, dtype=torch.float32) - disparity.float()
+    inside = (x >= 0) & (x <= w - 1)
+    x = x.clamp(0, w - 1)
+    x0 = x.floor().long().clamp(max=w - 2) if w > 1 else x.floor().long()
+    frac = x - x0
+    left = image.gather(1, x0)
+    right = image.gather(1, (x0 + 1).clamp(max=w - 1))
+    return left + frac * (right - left), inside
+
+
+def zncc(a: torch.Tensor, b: torch.Tensor, window: int) -> torch.Tensor:
+    """Zero-mean normalised cross-correlation of ``a`` and ``b`` (..., H, W) over the (2 window + 1)^2 window
+    around each pixel (clipped to the image), in [-1, 1]; 0 where either window is flat."""
+    ma, mb = box_mean(a, window), box_mean(b, window)
+    va = (box_mean(a * a, window) - ma * ma).clamp(min=0)
+    vb = (box_mean(b * b, window) - mb * mb).clamp(min=0)
+    cov = box_mean(a * b, window) - ma * mb
+    return cov / torch.sqrt(va * vb).clamp(min=1e-8)
+
+
+def local_match(
+    disparity: torch.Tensor,
+    left: torch.Tensor,
+    right: torch.Tensor,
+    radius: int = 8,
+    window: int = 3,
+    min_zncc: float = 0.5,
+    min_texture: float = 1e-4,
+) -> torch.Tensor:
+    """A prediction corrected by matching the views within ``radius`` px of it.
+
+    disparity: (H, W), px, of the left view. left, right: (H, W) grey (or (3, H, W) / (H, W, 3) colour, made grey),
+    values in [0, 1]. For each whole offset o in [-radius, radius] the right view is warped by disparity + o and
+    compared with the left over (2 window + 1)^2 windows by `zncc`; each pixel takes its best offset, refined by a
+    parabola through its neighbours' scores. Because the offset is relative to every pixel's own prediction, a
+    slanted surface that the network has right needs no slanted window. A pixel keeps its prediction where its best
+    score is below ``min_zncc``, its left window's variance is below ``min_texture`` (flat: nothing to match), or
+    its best offset is ``radius`` itself (the match may lie beyond the search). Returns (H, W), px.
+    """
+    left, right = _grey(left, disparity.shape), _grey(right, disparity.shape)
+    d = disparity.float()
+    ml = box_mean(left, window)
+    flat = box_mean(left * left, window) - ml * ml < min_texture
+    offsets = range(-radius, radius + 1)
+    scores = []
+    for o in offsets:
+        warped, inside = shift_rows(right, d + o)
+        scores.append(torch.where(inside, zncc(left, warped, window), torch.full_like(d, -1.0)))
+    score = torch.stack(scores)  # (2 radius + 1, H, W)
+    best = score.argmax(0)
+    n = len(offsets)
+    i = best.clamp(1, n - 2)
+    before, at, after = (score.gather(0, (i + k)[None])[0] for k in (-1, 0, 1))
+    curvature = before - 2 * at + after
+    sub = torch.where(curvature < -1e-6, 0.5 * (before - after) / curvature, torch.zeros_like(at)).clamp(-0.5, 0.5)
+    corrected = d + (i - radius).float() + sub
+    keep = flat | (score.gather(0, best[None])[0] < min_zncc) | (best == 0) | (best == n - 1)
+    return torch.where(keep, d, corrected)
+
+
+def _grey(image: torch.Tensor, shape: torch.Size) -> torch.Tensor:
+    if image.shape == shape:
+        return image.float()
+    if image.ndim == 3 and image.shape[:2] == shape and image.shape[2] == 3:
+        image = image.permute(2, 0, 1)
+    if image.ndim != 3 or image.shape[0] != 3 or image.shape[1:] != shape:
+        raise ValueError(f"view {tuple(image.shape)} is not the (H, W), (3, H, W) or (H, W, 3) of {tuple(shape)}")
+    weights = torch.tensor([0.299, 0.587, 0.114], dtype=torch.float32, device=image.device)
+    return (image.float() * weights[:, None, None]).sum(0)

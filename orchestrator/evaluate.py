@@ -74,13 +74,15 @@ def evaluate_checkpoint(
     prediction_format: str = "pfm",
     scale: float | str = 1.0,
     refine: int = 0,
+    match: int = 0,
 ) -> dict:
     """Devkit metrics of `checkpoint` on `data`, or (method `sgbm`, no checkpoint) of OpenCV's StereoSGBM with
     esnet.classical's reference parameters; `protocol: authors` scores as the authors' code does (per pair: the
     pair as a batch of one). The network runs on `device` (`auto`, `cpu`, `cuda`); `--save-predictions` files
     are `prediction_format` (`pfm`, or `kitti`: the submission layout `disp_0/NNNNNN_10.png`). `scale`: the views'
     resize factor for the network, or "auto" (esnet.models.predict); the scores are at the pairs' own size.
-    `refine`: the radius of the guided weighted median on each prediction (esnet.refine; 0: none)."""
+    `refine`, `match`: the radius of the guided weighted median and the half-width of the local match on each
+    prediction (stages.evaluation.sharpen; 0: none)."""
     if prediction_format not in PREDICTION_FORMATS:
         raise ValueError(f"--format {prediction_format!r}: expected one of {', '.join(PREDICTION_FORMATS)}")
     if scale != 1.0 and (method == "sgbm" or protocol == "authors"):
@@ -98,8 +100,8 @@ def evaluate_checkpoint(
         if scale == "auto" and model.reference_disparity is None:
             raise DataError(f"{checkpoint}: records no training disparity range for --scale auto; give a factor")
         produced = predictions(model, dataset, dev, max_pairs, protocol, scale)
-    if refine:
-        produced = refined(produced, refine)
+    if refine or match:
+        produced = refined(produced, refine, match)
     pairs, results = [], []
     total = len(dataset) if max_pairs is None else min(max_pairs, len(dataset))
     with Progress(total, f"evaluating {kind}", unit="pair") as bar:
@@ -134,9 +136,11 @@ def predict_pair(
     device: str = "cpu",
     scale: float | str = "auto",
     refine: int = 0,
+    match: int = 0,
 ) -> tuple[np.ndarray, float]:
     """The disparity of one pair, written to `out`, and the resize factor used. `scale` "auto" falls back to the
-    native size for a checkpoint that records no training disparity range; `refine` as in evaluate_checkpoint."""
+    native size for a checkpoint that records no training disparity range; `refine`, `match` as in
+    evaluate_checkpoint."""
     dev = resolve_device(device)
     retain_freed_memory()
     model = load_model(checkpoint, map_location=dev)
@@ -148,8 +152,8 @@ def predict_pair(
     if scale == "auto":
         scale = 1.0 if model.reference_disparity is None else auto_scale(model, lt, rt)
     d = predict(model, lt, rt, scale).disparity[0, 0].float().cpu()
-    if refine:
-        d = sharpen(d, views[0], refine, scale)
+    if refine or match:
+        d = sharpen(d, *views, refine, match, scale)
     d = d.numpy()
     if out.suffix.lower() == ".png":
         write_disparity_png(out, d)

@@ -49,12 +49,19 @@ class Scale(click.ParamType):
         return factor
 
 
-def refine_option(default: int):
-    return click.option(
-        "--refine", type=click.IntRange(0, 64), default=default, show_default=True, metavar="RADIUS",
+def refine_options(radius: int, match: int):
+    """--refine RADIUS and --match PX, with these defaults (stages.evaluation.sharpen)."""
+    median = click.option(
+        "--refine", type=click.IntRange(0, 64), default=radius, show_default=True, metavar="RADIUS",
         help="Sharpen outlines: a weighted median guided by the left view's colours over a (2 RADIUS + 1)^2 window "
              "(px of the views the network saw; 7 is the measured choice, docs/benchmarks.md). 0: off.",
     )  # fmt: skip
+    matched = click.option(
+        "--match", type=click.IntRange(0, 32), default=match, show_default=True, metavar="PX",
+        help="Before the median, correct each pixel by matching the views within PX of the prediction (normalised "
+             "cross-correlation; px of the views the network saw; 8 is the measured choice). 0: off.",
+    )  # fmt: skip
+    return lambda f: median(matched(f))
 
 
 def scale_option(default: str):

@@ -16,7 +16,7 @@ from esnet.data import EvalTransform, normalize, write_image
 from esnet.metrics import DisparityMetrics, occlusion_mask_quality
 from esnet.models import auto_scale, predict
 from esnet.protocols import AUTHORS_BATCH, AuthorsMetrics, authors_geometry
-from esnet.refine import weighted_median
+from esnet.refine import local_match, weighted_median
 from esnet.visualize import colorize_disparity, error_map, gray, panel
 
 
@@ -70,17 +70,27 @@ def predictions(
         yield PairResult(raw, disparity[0, 0].float().cpu().numpy(), vis, 1.0 if protocol == "authors" else factor)
 
 
-def sharpen(disparity: torch.Tensor, left: np.ndarray, radius: int, scale: float = 1.0) -> torch.Tensor:
-    """A (H, W) prediction through the weighted median guided by the uint8 (H, W, 3) left view (esnet.refine),
-    `radius` in px of the views the network saw: a pair predicted at a factor f is filtered at its own size with
-    radius / f."""
-    return weighted_median(disparity, torch.from_numpy(left).float() / 255, max(1, round(radius / scale)))
+def sharpen(
+    disparity: torch.Tensor, left: np.ndarray, right: np.ndarray, radius: int, match: int = 0, scale: float = 1.0
+) -> torch.Tensor:
+    """A (H, W) prediction of the uint8 (H, W, 3) views refined (esnet.refine): first matched within `match` px
+    of itself (`local_match`; 0: not), then through the weighted median guided by the left view over windows of
+    `radius` (0: not). Both are in px of the views the network saw: a pair predicted at a factor f is refined at
+    its own size with match / f and radius / f. The median comes second because it also removes the matcher's
+    few false matches (docs/benchmarks.md, "Session 17")."""
+    d = disparity
+    if match:
+        views = [torch.from_numpy(v).float() / 255 for v in (left, right)]
+        d = local_match(d, *views, max(1, round(match / scale)))
+    if radius:
+        d = weighted_median(d, torch.from_numpy(left).float() / 255, max(1, round(radius / scale)))
+    return d
 
 
-def refined(results: Iterator[PairResult], radius: int) -> Iterator[PairResult]:
+def refined(results: Iterator[PairResult], radius: int, match: int = 0) -> Iterator[PairResult]:
     """Each result's disparity through `sharpen`."""
     for r in results:
-        d = sharpen(torch.from_numpy(r.disparity), r.sample["left"], radius, r.scale)
+        d = sharpen(torch.from_numpy(r.disparity), r.sample["left"], r.sample["right"], radius, match, r.scale)
         yield PairResult(r.sample, d.numpy(), r.visibility, r.scale)
 
 

@@ -284,6 +284,10 @@ class EvaluateConfig(_DataFields):
     # Ours: the prediction through a weighted median guided by the left view's colours (esnet.refine), over a
     # (2 refine + 1)^2 window in px of the views the network saw; it sharpens blurred outlines. 0: off.
     refine: Annotated[int, Field(ge=0, le=64)] = 0
+    # Ours: before the median, each pixel matched within `match` px of the prediction by the views' normalised
+    # cross-correlation (esnet.refine.local_match), in px of the views the network saw; it corrects the network's
+    # 1-3 px errors inside textured surfaces. 0: off.
+    match: Annotated[int, Field(ge=0, le=32)] = 0
 
     @model_validator(mode="after")
     def _sgbm_only_for_sgbm(self) -> EvaluateConfig:
@@ -307,6 +311,8 @@ class EvaluateConfig(_DataFields):
             del out["scale"]
         if not self.refine:  # and those unrefined what they were before `refine`
             del out["refine"]
+        if not self.match:  # and those unmatched what they were before `match`
+            del out["match"]
         return out
 
 

@@ -1,6 +1,8 @@
-"""esnet.refine: the box mean, the colour guided filter and the guided weighted median, each against a slow
-per-pixel reference written here from the papers' definitions; then what a user relies on (blurred outlines come
-back sharp, a slanted surface stays where it is) and the `refine` option of the evaluate stage and the CLI."""
+"""esnet.refine: the box mean, the colour guided filter, the guided weighted median, the row warp and the windowed
+ZNCC, each against a slow per-pixel reference written here from the definitions; then what a user relies on
+(blurred outlines come back sharp, a slanted surface stays where it is, the local match finds the true disparity
+of a textured road within its radius whatever the cameras' gains) and the `refine` / `match` options of the
+evaluate stage and the CLI."""
 
 from __future__ import annotations
 
@@ -10,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from esnet.refine import box_mean, guided_filter, weighted_median
+from esnet.refine import box_mean, guided_filter, local_match, shift_rows, weighted_median, zncc
 
 
 def slow_box(x: np.ndarray, r: int) -> np.ndarray:
@@ -145,6 +147,72 @@ def test_weighted_median_rejects_an_image_of_another_size_and_keeps_a_constant_m
     assert torch.equal(weighted_median(flat, torch.rand(10, 12, 3)), flat)
 
 
+def test_shift_rows_samples_the_right_view_along_its_row_as_np_interp_does():
+    g = torch.Generator().manual_seed(3)
+    image, d = torch.rand(5, 17, generator=g), torch.rand(5, 17, generator=g) * 8 - 1
+    out, inside = shift_rows(image, d)
+    for y in range(5):
+        x = np.arange(17) - d[y].numpy()
+        assert np.allclose(out[y].numpy(), np.interp(x, np.arange(17), image[y].numpy()), atol=1e-6)
+        assert (inside[y].numpy() == ((x >= 0) & (x <= 16))).all()
+
+
+def test_zncc_is_the_correlation_coefficient_of_each_clipped_window():
+    g = torch.Generator().manual_seed(4)
+    a = torch.rand(9, 11, generator=g, dtype=torch.float64)
+    b = 0.5 * a + 0.5 * torch.rand(9, 11, generator=g, dtype=torch.float64)
+    ours = zncc(a, b, 2).numpy()
+    for i in range(9):
+        for j in range(11):
+            win = (slice(max(0, i - 2), i + 3), slice(max(0, j - 2), j + 3))
+            ref = np.corrcoef(a.numpy()[win].ravel(), b.numpy()[win].ravel())[0, 1]
+            assert abs(ours[i, j] - ref) < 1e-9
+    assert torch.equal(zncc(torch.ones(6, 6), torch.rand(6, 6), 1), torch.zeros(6, 6))  # a flat window: 0
+
+
+def road_pair(h: int = 48, w: int = 160):
+    """A textured road seen by two cameras: disparity 6 + 0.5 px per row (a slant no fronto-parallel window
+    fits), the right view each left row shifted by its disparity: rows of random values every 4 px, linearly
+    interpolated, so a shifted row is exactly the texture at the shifted positions."""
+    g = np.random.default_rng(5)
+    knots = g.random((h, w // 4 + 40))
+    texture = lambda u, y: np.interp(u, np.arange(knots.shape[1]) * 4 - 80, knots[y])  # noqa: E731
+    truth = np.tile((6 + 0.5 * np.arange(h, dtype=np.float32))[:, None], (1, w))
+    left = np.stack([texture(np.arange(w), y) for y in range(h)])
+    right = np.stack([texture(np.arange(w) + truth[y, 0], y) for y in range(h)])
+    return truth, torch.from_numpy(left).float(), torch.from_numpy(right).float()
+
+
+def test_local_match_finds_a_slanted_road_within_its_radius_whatever_the_gain():
+    """The prediction off by a smooth error of up to 3 px (1.2 px on average) comes back within a fifth of a pixel
+    of the truth on average and half a pixel at the 95th percentile (away from the left border, where the match
+    falls outside the right view), also when one camera is darker. The error left is the error's own variation
+    inside a 7x7 window (up to 0.4 px per row here) and the parabola's sub-pixel bias (0.03 px on a perfect
+    prediction)."""
+    truth, left, right = road_pair()
+    h, w = truth.shape
+    error = 3 * np.sin(np.arange(w) / 9)[None] * np.cos(np.arange(h) / 7)[:, None]
+    predicted = torch.from_numpy(truth + error.astype(np.float32))
+    for r in (right, 0.6 * right + 0.25):
+        out = local_match(predicted, left, r, radius=4).numpy()
+        interior = np.s_[4:-4, 40:-4]
+        left_over = np.abs(out - truth)[interior]
+        assert left_over.mean() < 0.2 and np.percentile(left_over, 95) < 0.5, left_over.mean()
+        assert np.abs(error[interior]).mean() > 1.1
+
+
+def test_local_match_keeps_the_prediction_where_there_is_nothing_to_match():
+    """Flat views, and views that match no offset (unrelated noise), leave the prediction as it is."""
+    d = torch.full((20, 40), 5.0) + torch.rand(20, 40)
+    assert torch.equal(local_match(d, torch.full((20, 40), 0.5), torch.full((20, 40), 0.5)), d)
+    g = torch.Generator().manual_seed(6)
+    left, right = torch.rand(20, 40, generator=g), torch.rand(20, 40, generator=g)
+    kept = (local_match(d, left, right, min_zncc=0.9) == d).float().mean()
+    assert kept > 0.95
+    with pytest.raises(ValueError, match="is not the"):
+        local_match(d, torch.rand(20, 41), right)
+
+
 # ------------------------------------------------------------------------------------- the product's `refine`
 
 
@@ -152,10 +220,12 @@ def test_refine_is_part_of_an_evaluate_stage_key_only_when_set():
     from stages.kinds_config import EvaluateConfig
 
     plain = EvaluateConfig(data="sf:test").key_fields()
-    assert "refine" not in plain
+    assert "refine" not in plain and "match" not in plain
     assert EvaluateConfig(data="sf:test", refine=7).key_fields()["refine"] == 7
-    with pytest.raises(ValueError):
-        EvaluateConfig(data="sf:test", refine=-1)
+    assert EvaluateConfig(data="sf:test", refine=7, match=8).key_fields()["match"] == 8
+    for bad in ({"refine": -1}, {"match": 33}):
+        with pytest.raises(ValueError):
+            EvaluateConfig(data="sf:test", **bad)
 
 
 def test_evaluate_refine_filters_each_prediction_with_esnet_refine(tmp_path, kitti_small):
@@ -168,23 +238,26 @@ def test_evaluate_refine_filters_each_prediction_with_esnet_refine(tmp_path, kit
 
     runner = CliRunner()
     data = f"kitti2015={kitti_small}:val"
-    for radius in ("0", "3"):
-        pred = tmp_path / f"pred{radius}"
-        args = ["evaluate", "--method", "sgbm", "--data", data, "--max-pairs", "2", "--refine", radius,
-                "--save-predictions", str(pred), "--json", str(tmp_path / f"r{radius}.json")]  # fmt: skip
+    for name, options in (("0", ["--refine", "0"]), ("3", ["--refine", "3"]), ("m", ["--refine", "3", "--match", "4"])):
+        pred = tmp_path / f"pred{name}"
+        args = ["evaluate", "--method", "sgbm", "--data", data, "--max-pairs", "2", *options,
+                "--save-predictions", str(pred), "--json", str(tmp_path / f"r{name}.json")]  # fmt: skip
         result = runner.invoke(main, args)
         assert result.exit_code == 0, result.output
     sample = build_dataset("kitti2015", kitti_small, "val")[0]
-    raw, done = (read_pfm(tmp_path / f"pred{r}" / f"{sample['id']}.pfm") for r in ("0", "3"))
-    expected = weighted_median(torch.from_numpy(raw), torch.from_numpy(sample["left"]).float() / 255, 3).numpy()
+    raw, done, both = (read_pfm(tmp_path / f"pred{r}" / f"{sample['id']}.pfm") for r in ("0", "3", "m"))
+    left, right = (torch.from_numpy(sample[v]).float() / 255 for v in ("left", "right"))
+    expected = weighted_median(torch.from_numpy(raw), left, 3).numpy()
     assert np.allclose(done, expected, atol=1e-4) and not np.allclose(done, raw)
+    matched = local_match(torch.from_numpy(raw), left, right, 4)
+    assert np.allclose(both, weighted_median(matched, left, 3).numpy(), atol=1e-4) and not np.allclose(both, done)
     metrics = [json.loads((tmp_path / f"r{r}.json").read_text())["metrics"] for r in ("0", "3")]
     assert metrics[0]["count"] == metrics[1]["count"] and metrics[0]["epe"] != metrics[1]["epe"]
     bad = runner.invoke(main, ["evaluate", "--method", "sgbm", "--data", data, "--refine", "-2"])
     assert bad.exit_code == 2 and "Traceback" not in bad.output
 
 
-def test_predict_refines_by_default_and_refine_0_gives_the_network_s_own_map(tmp_path, kitti_small):
+def test_predict_refines_by_default_and_refine_0_match_0_gives_the_network_s_own_map(tmp_path, kitti_small):
     from click.testing import CliRunner
 
     from esnet.data import read_image, read_pfm
@@ -197,13 +270,13 @@ def test_predict_refines_by_default_and_refine_0_gives_the_network_s_own_map(tmp
     left, right = (kitti_small / "training" / side / "000000_10.png" for side in ("image_2", "image_3"))
     runner = CliRunner()
     maps = {}
-    for args in ([], ["--refine", "0"]):
+    for args in ([], ["--refine", "0", "--match", "0"]):
         out = tmp_path / f"d{len(args)}.pfm"
         result = runner.invoke(main, ["predict", "--checkpoint", str(ckpt), str(left), str(right), "--out", str(out),
                                       "--scale", "1", *args])  # fmt: skip
         assert result.exit_code == 0, result.output
         maps[len(args)] = read_pfm(out)
-    assert result.output.strip().endswith("(scale 1, refine 0)")
-    guide = torch.from_numpy(read_image(left)).float() / 255
-    expected = weighted_median(torch.from_numpy(maps[2]), guide, 7).numpy()
+    assert result.output.strip().endswith("(scale 1, refine 0, match 0)")
+    views = [torch.from_numpy(read_image(p)).float() / 255 for p in (left, right)]
+    expected = weighted_median(local_match(torch.from_numpy(maps[4]), *views, 8), views[0], 7).numpy()
     assert np.allclose(maps[0], expected, atol=1e-4)

@@ -2,7 +2,7 @@
 # ESNet zero-shot, StereoSGBM beside it, then the same network after 200 `pretrain` iterations on those pairs'
 # images (crop 256x512, batch 1, from the pipeline's last training stage; the adaptation defaults: BatchNorm
 # frozen, photometric loss plus StereoSGBM's confident matches; the stage never reads the disparity files), scored
-# again; `*_refined`: both networks again through the edge-sharpening filter. In the workspace of `orchestrate
+# again; `*_refined`: both networks again refined as `orchestrate predict` refines (match, then median). In the workspace of `orchestrate
 # run pipelines/bench/time_to_accuracy.yaml`, its `sf` stage is reused.
 #
 #   PAIRS_ROOT=/path/to/pairs orchestrate run pipelines/bench/real_pairs.yaml
@@ -23,7 +23,7 @@ stages:
   real_sgbm: {kind: evaluate, method: sgbm, data: real, visualize: 4}
   real_pre: {kind: pretrain, from: sf, data: real, iterations: 200, batch_size: 1, crop: [256, 512]}
   real_adapted: {kind: evaluate, from: real_pre, data: real, visualize: 4, scale: auto}
-  # Both networks' predictions again through the left-view-guided weighted median (esnet.refine, radius 7 px of
-  # the views the network saw): sharper outlines (docs/benchmarks.md "Session 16").
-  real_zero_refined: {kind: evaluate, from: sf, data: real, visualize: 4, scale: auto, refine: 7}
-  real_adapted_refined: {kind: evaluate, from: real_pre, data: real, visualize: 4, scale: auto, refine: 7}
+  # Both networks' predictions again, each pixel matched within 8 px of itself, then through the left-view-guided
+  # weighted median of radius 7 (esnet.refine; px of the views the network saw; docs/benchmarks.md "Session 17").
+  real_zero_refined: {kind: evaluate, from: sf, data: real, visualize: 4, scale: auto, refine: 7, match: 8}
+  real_adapted_refined: {kind: evaluate, from: real_pre, data: real, visualize: 4, scale: auto, refine: 7, match: 8}

@@ -18,6 +18,7 @@ datasets:
 stages:
   sf: {kind: train, data: "sf:train", val: "sf:test", preset: quick, iterations_per_round: 2500}
   sf_test: {kind: evaluate, from: sf, data: "sf:test", visualize: 4}
-  # The same predictions through the left-view-guided weighted median (esnet.refine): outlines sharpen
-  # (docs/benchmarks.md "Session 16": 2.56 -> 2.10 px on these pairs); `sf_test` stays the network's own figure.
-  sf_test_refined: {kind: evaluate, from: sf, data: "sf:test", visualize: 4, refine: 7}
+  # The same predictions refined as `orchestrate predict` does by default (esnet.refine): each pixel matched within
+  # 8 px of the prediction, then the left-view-guided weighted median sharpens the outlines (docs/benchmarks.md
+  # "Session 17"); `sf_test` stays the network's own figure.
+  sf_test_refined: {kind: evaluate, from: sf, data: "sf:test", visualize: 4, refine: 7, match: 8}
