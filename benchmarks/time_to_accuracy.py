@@ -106,8 +106,8 @@ def markdown(results: list[dict], command: str, figure_path: Path) -> str:
         f"**Time to accuracy** ({time.strftime('%Y-%m-%d %H:%M')}, {machine()}, `{command}`): "
         "`pipelines/bench/time_to_accuracy.yaml` on a fresh workspace each (world generation included in the wall).",
         "",
-        "| model | wall s | final test EPE | D1-all % | bad-2 % | mask AUC | targets met | refined (`refine: 7`): "
-        "EPE / D1-all / bad-2 |",
+        "| model | wall s | final test EPE | D1-all % | bad-2 % | mask AUC | targets met "
+        "| refined (`refine: 7, match: 8`): EPE / D1-all / bad-2 |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
