@@ -188,7 +188,8 @@ def local_match(
     parabola through its neighbours' scores. Because the offset is relative to every pixel's own prediction, a
     slanted surface that the network has right needs no slanted window. A pixel keeps its prediction where its best
     score is below ``min_zncc``, its left window's variance is below ``min_texture`` (flat: nothing to match), or
-    its best offset is ``radius`` itself (the match may lie beyond the search). Returns (H, W), px.
+    its best offset is ``radius`` itself (the match may lie beyond the search). Offsets that would make the
+    disparity negative are not searched. Returns (H, W), px, never below 0.
     """
     left, right = _grey(left, disparity.shape), _grey(right, disparity.shape)
     d = disparity.float()
@@ -198,7 +199,8 @@ def local_match(
     scores = []
     for o in offsets:
         warped, inside = shift_rows(right, d + o)
-        scores.append(torch.where(inside, zncc(left, warped, window), torch.full_like(d, -1.0)))
+        possible = inside & (d + o >= 0)  # a left pixel's match never lies to its right
+        scores.append(torch.where(possible, zncc(left, warped, window), torch.full_like(d, -1.0)))
     score = torch.stack(scores)  # (2 radius + 1, H, W)
     best = score.argmax(0)
     n = len(offsets)
@@ -206,7 +208,7 @@ def local_match(
     before, at, after = (score.gather(0, (i + k)[None])[0] for k in (-1, 0, 1))
     curvature = before - 2 * at + after
     sub = torch.where(curvature < -1e-6, 0.5 * (before - after) / curvature, torch.zeros_like(at)).clamp(-0.5, 0.5)
-    corrected = d + (i - radius).float() + sub
+    corrected = (d + (i - radius).float() + sub).clamp(min=0)
     keep = flat | (score.gather(0, best[None])[0] < min_zncc) | (best == 0) | (best == n - 1)
     return torch.where(keep, d, corrected)
 

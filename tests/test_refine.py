@@ -213,6 +213,15 @@ def test_local_match_keeps_the_prediction_where_there_is_nothing_to_match():
         local_match(d, torch.rand(20, 41), right)
 
 
+def test_local_match_never_makes_a_disparity_negative():
+    """An untrained network answers about 0 everywhere; unrelated views then offer their best score at any offset,
+    and a negative disparity would be no match at all (and cannot be written as KITTI's uint16 PNG)."""
+    g = torch.Generator().manual_seed(7)
+    near_zero = torch.rand(30, 50, generator=g) * 0.3
+    out = local_match(near_zero, torch.rand(30, 50, generator=g), torch.rand(30, 50, generator=g), min_zncc=-1)
+    assert out.min() >= 0 and not torch.equal(out, near_zero)
+
+
 # ------------------------------------------------------------------------------------- the product's `refine`
 
 
