@@ -115,12 +115,7 @@ def weighted_median(
     least 1). levels: at most this many evenly spaced disparity levels (1 px apart where the map's range
     allows); the median is interpolated between two levels, so it is not quantised to them. Returns (H, W), px.
     """
-    if image.ndim == 3 and image.shape[:2] == disparity.shape and image.shape[2] == 3:
-        image = image.permute(2, 0, 1)
-    if image.ndim != 3 or image.shape[0] != 3 or image.shape[1:] != disparity.shape:
-        raise ValueError(
-            f"image {tuple(image.shape)} is not the (3, H, W) or (H, W, 3) of disparity {tuple(disparity.shape)}"
-        )
+    image = _channels_first(image, disparity.shape, "image", "(3, H, W) or (H, W, 3) of disparity")
     d = disparity.float()
     lo, hi = float(d.min()), float(d.max())
     if hi - lo < 1e-6:
@@ -164,9 +159,19 @@ def shift_rows(image: torch.Tensor, disparity: torch.Tensor) -> tuple[torch.Tens
 def zncc(a: torch.Tensor, b: torch.Tensor, window: int) -> torch.Tensor:
     """Zero-mean normalised cross-correlation of ``a`` and ``b`` (..., H, W) over the (2 window + 1)^2 window
     around each pixel (clipped to the image), in [-1, 1]; 0 where either window is flat."""
-    ma, mb = box_mean(a, window), box_mean(b, window)
-    va = (box_mean(a * a, window) - ma * ma).clamp(min=0)
-    vb = (box_mean(b * b, window) - mb * mb).clamp(min=0)
+    return _zncc(a, _window_moments(a, window), b, window)
+
+
+def _window_moments(a: torch.Tensor, window: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The mean and the (non-negative) variance of ``a`` over each window."""
+    mean = box_mean(a, window)
+    return mean, (box_mean(a * a, window) - mean * mean).clamp(min=0)
+
+
+def _zncc(a: torch.Tensor, moments: tuple[torch.Tensor, torch.Tensor], b: torch.Tensor, window: int) -> torch.Tensor:
+    """`zncc` with ``a``'s window moments given: a search compares one view with many warps of the other."""
+    ma, va = moments
+    mb, vb = _window_moments(b, window)
     cov = box_mean(a * b, window) - ma * mb
     return cov / torch.sqrt(va * vb).clamp(min=1e-8)
 
@@ -193,14 +198,14 @@ def local_match(
     """
     left, right = _grey(left, disparity.shape), _grey(right, disparity.shape)
     d = disparity.float()
-    ml = box_mean(left, window)
-    flat = box_mean(left * left, window) - ml * ml < min_texture
+    moments = _window_moments(left, window)  # the left view's, shared by every offset
+    flat = moments[1] < min_texture
     offsets = range(-radius, radius + 1)
     scores = []
     for o in offsets:
         warped, inside = shift_rows(right, d + o)
         possible = inside & (d + o >= 0)  # a left pixel's match never lies to its right
-        scores.append(torch.where(possible, zncc(left, warped, window), torch.full_like(d, -1.0)))
+        scores.append(torch.where(possible, _zncc(left, moments, warped, window), torch.full_like(d, -1.0)))
     score = torch.stack(scores)  # (2 radius + 1, H, W)
     best = score.argmax(0)
     n = len(offsets)
@@ -213,12 +218,18 @@ def local_match(
     return torch.where(keep, d, corrected)
 
 
-def _grey(image: torch.Tensor, shape: torch.Size) -> torch.Tensor:
-    if image.shape == shape:
-        return image.float()
+def _channels_first(image: torch.Tensor, shape: torch.Size, what: str, forms: str) -> torch.Tensor:
+    """A colour image of `shape` as (3, H, W), from (3, H, W) or (H, W, 3); anything else is a ValueError."""
     if image.ndim == 3 and image.shape[:2] == shape and image.shape[2] == 3:
         image = image.permute(2, 0, 1)
     if image.ndim != 3 or image.shape[0] != 3 or image.shape[1:] != shape:
-        raise ValueError(f"view {tuple(image.shape)} is not the (H, W), (3, H, W) or (H, W, 3) of {tuple(shape)}")
+        raise ValueError(f"{what} {tuple(image.shape)} is not the {forms} {tuple(shape)}")
+    return image
+
+
+def _grey(image: torch.Tensor, shape: torch.Size) -> torch.Tensor:
+    if image.shape == shape:
+        return image.float()
+    image = _channels_first(image, shape, "view", "(H, W), (3, H, W) or (H, W, 3) of")
     weights = torch.tensor([0.299, 0.587, 0.114], dtype=torch.float32, device=image.device)
     return (image.float() * weights[:, None, None]).sum(0)

@@ -78,12 +78,11 @@ def sharpen(
     `radius` (0: not). Both are in px of the views the network saw: a pair predicted at a factor f is refined at
     its own size with match / f and radius / f. The median comes second because it also removes the matcher's
     few false matches (docs/benchmarks.md, "Session 17")."""
-    d = disparity
+    d, guide = disparity, torch.from_numpy(left).float() / 255
     if match:
-        views = [torch.from_numpy(v).float() / 255 for v in (left, right)]
-        d = local_match(d, *views, max(1, round(match / scale)))
+        d = local_match(d, guide, torch.from_numpy(right).float() / 255, max(1, round(match / scale)))
     if radius:
-        d = weighted_median(d, torch.from_numpy(left).float() / 255, max(1, round(radius / scale)))
+        d = weighted_median(d, guide, max(1, round(radius / scale)))
     return d
 
 
