@@ -1,13 +1,13 @@
 """What the refinement of esnet.refine (the local match, then the guided weighted median) does to a checkpoint's
-predictions: the devkit scores of the same predictions unrefined and at each (match, radius), the seconds per pair,
-and a picture.
+predictions: the devkit scores of the same predictions unrefined and at each (match, radius, passes), the seconds
+per pair, and a picture.
 
     python benchmarks/refine.py --checkpoint STAGE/final.pt --data KIND=ROOT[:SPLIT] [--radius 3 7 11 21]
-        [--match 0 8] [--scale 1|auto] [--max-pairs N] [--figure PATH --pair I] [--json F]
+        [--match 0 8] [--passes 1 2] [--scale 1|auto] [--max-pairs N] [--figure PATH --pair I] [--json F]
 
 The network runs once per pair; every row refines the same predictions, so the rows differ only by the
 refinement. Radius and match are in px of the views the network saw (at `--scale auto` both run at the pair's size,
-divided by the factor), as `orchestrate evaluate --refine R --match M` takes them.
+divided by the factor), as `orchestrate evaluate --refine R --match M --passes N` takes them.
 """
 
 from __future__ import annotations
@@ -38,6 +38,7 @@ def main() -> None:
     p.add_argument("--data", required=True, metavar="KIND=ROOT[:SPLIT]")
     p.add_argument("--radius", type=int, nargs="+", default=[3, 7, 11, 21], help="0: the match alone")
     p.add_argument("--match", type=int, nargs="+", default=[0], help="0: the median alone")
+    p.add_argument("--passes", type=int, nargs="+", default=[1], help="match and median this many times")
     p.add_argument("--scale", default="1")
     p.add_argument("--max-pairs", type=int)
     p.add_argument("--threads", type=int, default=2)
@@ -53,18 +54,19 @@ def main() -> None:
     t0 = time.perf_counter()
     with torch.no_grad():
         raw = list(predictions(model, dataset, torch.device("cpu"), args.max_pairs, scale=scale))
-    rows = [{"match": 0, "radius": 0, **scores(raw), "s_per_pair": round((time.perf_counter() - t0) / len(raw), 3)}]
+    seconds = round((time.perf_counter() - t0) / len(raw), 3)
+    rows = [{"match": 0, "radius": 0, "passes": 0, **scores(raw), "s_per_pair": seconds}]
     print(json.dumps(rows[-1]), flush=True)
-    by_setting = {(0, 0): raw}
+    by_setting = {(0, 0, 0): raw}
     for match in args.match:
         for radius in args.radius:
-            if (match, radius) in by_setting:
-                continue
-            t0 = time.perf_counter()
-            by_setting[match, radius] = list(refined(iter(raw), radius, match))
-            rows.append({"match": match, "radius": radius, **scores(by_setting[match, radius]),
-                         "s_per_pair": round((time.perf_counter() - t0) / len(raw), 3)})  # fmt: skip
-            print(json.dumps(rows[-1]), flush=True)
+            for passes in args.passes if match or radius else []:
+                t0 = time.perf_counter()
+                by_setting[match, radius, passes] = list(refined(iter(raw), radius, match, passes))
+                rows.append({"match": match, "radius": radius, "passes": passes,
+                             **scores(by_setting[match, radius, passes]),
+                             "s_per_pair": round((time.perf_counter() - t0) / len(raw), 3)})  # fmt: skip
+                print(json.dumps(rows[-1]), flush=True)
     if args.json:
         args.json.write_text(json.dumps({"checkpoint": str(args.checkpoint), "data": args.data, "rows": rows}))
     if args.figure:
@@ -72,14 +74,11 @@ def main() -> None:
         valid = raw[args.pair].sample["valid"]
         top = float(np.percentile(gt[valid], 99)) if valid.any() else None
         columns = [panel([raw[args.pair].sample["left"], colorize_disparity(gt, top, valid)], ["left view", "truth"])]
-        for (match, radius), results in by_setting.items():
+        for (match, radius, passes), results in by_setting.items():
             d = results[args.pair].disparity
             epe = float(np.abs(d - gt)[valid].mean())
-            name = (
-                "network"
-                if radius == match == 0
-                else " ".join(f"{k} {v}" for k, v in (("match", match), ("refine", radius)) if v)
-            )
+            shown = (("match", match), ("refine", radius), ("x", passes if passes > 1 else 0))
+            name = "network" if not passes else " ".join(f"{k} {v}" for k, v in shown if v)
             columns.append(
                 panel([colorize_disparity(d, top), error_map(d, gt, valid)], [f"{name}: {epe:.2f} px", "error"])
             )

@@ -75,14 +75,15 @@ def evaluate_checkpoint(
     scale: float | str = 1.0,
     refine: int = 0,
     match: int = 0,
+    passes: int = 1,
 ) -> dict:
     """Devkit metrics of `checkpoint` on `data`, or (method `sgbm`, no checkpoint) of OpenCV's StereoSGBM with
     esnet.classical's reference parameters; `protocol: authors` scores as the authors' code does (per pair: the
     pair as a batch of one). The network runs on `device` (`auto`, `cpu`, `cuda`); `--save-predictions` files
     are `prediction_format` (`pfm`, or `kitti`: the submission layout `disp_0/NNNNNN_10.png`). `scale`: the views'
     resize factor for the network, or "auto" (esnet.models.predict); the scores are at the pairs' own size.
-    `refine`, `match`: the radius of the guided weighted median and the half-width of the local match on each
-    prediction (stages.evaluation.sharpen; 0: none)."""
+    `refine`, `match`, `passes`: the radius of the guided weighted median and the half-width of the local match on
+    each prediction (0: none), and how many times both run (stages.evaluation.sharpen)."""
     if prediction_format not in PREDICTION_FORMATS:
         raise ValueError(f"--format {prediction_format!r}: expected one of {', '.join(PREDICTION_FORMATS)}")
     if scale != 1.0 and (method == "sgbm" or protocol == "authors"):
@@ -101,7 +102,7 @@ def evaluate_checkpoint(
             raise DataError(f"{checkpoint}: records no training disparity range for --scale auto; give a factor")
         produced = predictions(model, dataset, dev, max_pairs, protocol, scale)
     if refine or match:
-        produced = refined(produced, refine, match)
+        produced = refined(produced, refine, match, passes)
     pairs, results = [], []
     total = len(dataset) if max_pairs is None else min(max_pairs, len(dataset))
     with Progress(total, f"evaluating {kind}", unit="pair") as bar:
@@ -137,9 +138,10 @@ def predict_pair(
     scale: float | str = "auto",
     refine: int = 0,
     match: int = 0,
+    passes: int = 1,
 ) -> tuple[np.ndarray, float]:
     """The disparity of one pair, written to `out`, and the resize factor used. `scale` "auto" falls back to the
-    native size for a checkpoint that records no training disparity range; `refine`, `match` as in
+    native size for a checkpoint that records no training disparity range; `refine`, `match`, `passes` as in
     evaluate_checkpoint."""
     dev = resolve_device(device)
     retain_freed_memory()
@@ -153,7 +155,7 @@ def predict_pair(
         scale = 1.0 if model.reference_disparity is None else auto_scale(model, lt, rt)
     d = predict(model, lt, rt, scale).disparity[0, 0].float().cpu()
     if refine or match:
-        d = sharpen(d, *views, refine, match, scale)
+        d = sharpen(d, *views, refine, match, scale, passes)
     d = d.numpy()
     if out.suffix.lower() == ".png":
         write_disparity_png(out, d)

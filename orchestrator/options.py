@@ -49,8 +49,8 @@ class Scale(click.ParamType):
         return factor
 
 
-def refine_options(radius: int, match: int):
-    """--refine RADIUS and --match PX, with these defaults (stages.evaluation.sharpen)."""
+def refine_options(radius: int, match: int, passes: int):
+    """--refine RADIUS, --match PX and --passes N, with these defaults (stages.evaluation.sharpen)."""
     median = click.option(
         "--refine", type=click.IntRange(0, 64), default=radius, show_default=True, metavar="RADIUS",
         help="Sharpen outlines: a weighted median guided by the left view's colours over a (2 RADIUS + 1)^2 window "
@@ -61,7 +61,11 @@ def refine_options(radius: int, match: int):
         help="Before the median, correct each pixel by matching the views within PX of the prediction (normalised "
              "cross-correlation; px of the views the network saw; 8 is the measured choice). 0: off.",
     )  # fmt: skip
-    return lambda f: median(matched(f))
+    repeated = click.option(
+        "--passes", type=click.IntRange(1, 4), default=passes, show_default=True, metavar="N",
+        help="Run the match and the median N times, each pass on the last one's result (2 is the measured choice).",
+    )  # fmt: skip
+    return lambda f: median(matched(repeated(f)))
 
 
 def scale_option(default: str):

@@ -71,25 +71,35 @@ def predictions(
 
 
 def sharpen(
-    disparity: torch.Tensor, left: np.ndarray, right: np.ndarray, radius: int, match: int = 0, scale: float = 1.0
+    disparity: torch.Tensor,
+    left: np.ndarray,
+    right: np.ndarray,
+    radius: int,
+    match: int = 0,
+    scale: float = 1.0,
+    passes: int = 1,
 ) -> torch.Tensor:
     """A (H, W) prediction of the uint8 (H, W, 3) views refined (esnet.refine): first matched within `match` px
     of itself (`local_match`; 0: not), then through the weighted median guided by the left view over windows of
-    `radius` (0: not). Both are in px of the views the network saw: a pair predicted at a factor f is refined at
-    its own size with match / f and radius / f. The median comes second because it also removes the matcher's
-    few false matches (docs/benchmarks.md, "Session 17")."""
+    `radius` (0: not), the two `passes` times over (each pass starts from the last one's result, so a pixel
+    can move up to passes x match). Both are in px of the views the network saw: a pair predicted at a factor f
+    is refined at its own size with match / f and radius / f. The median comes second because it also removes
+    the matcher's few false matches (docs/benchmarks.md, "Session 17")."""
     d, guide = disparity, torch.from_numpy(left).float() / 255
-    if match:
-        d = local_match(d, guide, torch.from_numpy(right).float() / 255, max(1, round(match / scale)))
-    if radius:
-        d = weighted_median(d, guide, max(1, round(radius / scale)))
+    other = torch.from_numpy(right).float() / 255 if match else None
+    for _ in range(passes):
+        if match:
+            d = local_match(d, guide, other, max(1, round(match / scale)))
+        if radius:
+            d = weighted_median(d, guide, max(1, round(radius / scale)))
     return d
 
 
-def refined(results: Iterator[PairResult], radius: int, match: int = 0) -> Iterator[PairResult]:
+def refined(results: Iterator[PairResult], radius: int, match: int = 0, passes: int = 1) -> Iterator[PairResult]:
     """Each result's disparity through `sharpen`."""
     for r in results:
-        d = sharpen(torch.from_numpy(r.disparity), r.sample["left"], r.sample["right"], radius, match, r.scale)
+        d = torch.from_numpy(r.disparity)
+        d = sharpen(d, r.sample["left"], r.sample["right"], radius, match, r.scale, passes)
         yield PairResult(r.sample, d.numpy(), r.visibility, r.scale)
 
 

@@ -152,7 +152,7 @@ class Evaluate(_Kind):
                 )
             results = predictions(model, dataset, device, cfg.max_pairs, cfg.protocol, cfg.scale)
         if cfg.refine or cfg.match:
-            results = refined(results, cfg.refine, cfg.match)
+            results = refined(results, cfg.refine, cfg.match, cfg.passes)
         folder = ctx.work_dir / "visualizations"
         factors: list[float] = []
         artifacts: list[Path] = []

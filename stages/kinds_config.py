@@ -288,6 +288,9 @@ class EvaluateConfig(_DataFields):
     # cross-correlation (esnet.refine.local_match), in px of the views the network saw; it corrects the network's
     # 1-3 px errors inside textured surfaces. 0: off.
     match: Annotated[int, Field(ge=0, le=32)] = 0
+    # Ours: match and median this many times in all, each pass on the last one's result (docs/benchmarks.md,
+    # "Session 18").
+    passes: Annotated[int, Field(ge=1, le=4)] = 1
 
     @model_validator(mode="after")
     def _sgbm_only_for_sgbm(self) -> EvaluateConfig:
@@ -295,6 +298,8 @@ class EvaluateConfig(_DataFields):
             raise ValueError("`sgbm` parameters apply to `method: sgbm` only (add it, or remove `sgbm:`)")
         if self.scale != 1.0 and (self.method == "sgbm" or self.protocol == "authors"):
             raise ValueError("`scale` applies to a network under the devkit protocol only (remove it)")
+        if self.passes > 1 and not (self.refine or self.match):
+            raise ValueError("`passes` repeats the refinement: give `refine` or `match` too (or remove `passes`)")
         return self
 
     @property
@@ -313,6 +318,8 @@ class EvaluateConfig(_DataFields):
             del out["refine"]
         if not self.match:  # and those unmatched what they were before `match`
             del out["match"]
+        if self.passes == 1:  # and those of one pass what they were before `passes`
+            del out["passes"]
         return out
 
 

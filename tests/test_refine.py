@@ -232,9 +232,30 @@ def test_refine_is_part_of_an_evaluate_stage_key_only_when_set():
     assert "refine" not in plain and "match" not in plain
     assert EvaluateConfig(data="sf:test", refine=7).key_fields()["refine"] == 7
     assert EvaluateConfig(data="sf:test", refine=7, match=8).key_fields()["match"] == 8
-    for bad in ({"refine": -1}, {"match": 33}):
+    assert "passes" not in EvaluateConfig(data="sf:test", refine=7, passes=1).key_fields()
+    assert EvaluateConfig(data="sf:test", match=8, passes=2).key_fields()["passes"] == 2
+    for bad in ({"refine": -1}, {"match": 33}, {"refine": 7, "passes": 0}, {"match": 8, "passes": 5}):
         with pytest.raises(ValueError):
             EvaluateConfig(data="sf:test", **bad)
+    with pytest.raises(ValueError, match="`passes` repeats the refinement: give `refine` or `match` too"):
+        EvaluateConfig(data="sf:test", passes=2)
+
+
+def test_a_second_pass_refines_the_first_pass_s_result():
+    """`passes: 2` is the match and the median applied again to their own output, each at the radii divided by
+    the prediction's factor, and it moves the map further than one pass."""
+    from stages.evaluation import sharpen
+
+    g = torch.Generator().manual_seed(3)
+    texture = (torch.rand(48, 96, generator=g) * 255).to(torch.uint8)
+    left = texture[:, :, None].expand(48, 96, 3).numpy().copy()
+    right = torch.roll(texture, -5, dims=1)[:, :, None].expand(48, 96, 3).numpy().copy()  # true disparity 5
+    guess = torch.full((48, 96), 2.0) + torch.rand(48, 96, generator=g)
+    once = sharpen(guess, left, right, 3, 2, 0.5)
+    twice = sharpen(guess, left, right, 3, 2, 0.5, passes=2)
+    assert torch.equal(twice, sharpen(once, left, right, 3, 2, 0.5))
+    inner = (slice(8, -8), slice(16, -16))
+    assert (twice - 5).abs()[inner].mean() < (once - 5).abs()[inner].mean()
 
 
 def test_evaluate_refine_filters_each_prediction_with_esnet_refine(tmp_path, kitti_small):
@@ -285,7 +306,9 @@ def test_predict_refines_by_default_and_refine_0_match_0_gives_the_network_s_own
                                       "--scale", "1", *args])  # fmt: skip
         assert result.exit_code == 0, result.output
         maps[len(args)] = read_pfm(out)
-    assert result.output.strip().endswith("(scale 1, refine 0, match 0)")
+    assert result.output.strip().endswith("(scale 1, refine 0, match 0, passes 2)")
     views = [torch.from_numpy(read_image(p)).float() / 255 for p in (left, right)]
-    expected = weighted_median(local_match(torch.from_numpy(maps[4]), *views, 8), views[0], 7).numpy()
-    assert np.allclose(maps[0], expected, atol=1e-4)
+    expected = torch.from_numpy(maps[4])
+    for _ in range(2):  # the default: two passes of match 8, then median 7
+        expected = weighted_median(local_match(expected, *views, 8), views[0], 7)
+    assert np.allclose(maps[0], expected.numpy(), atol=1e-4)

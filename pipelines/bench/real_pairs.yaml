@@ -24,6 +24,8 @@ stages:
   real_pre: {kind: pretrain, from: sf, data: real, iterations: 200, batch_size: 1, crop: [256, 512]}
   real_adapted: {kind: evaluate, from: real_pre, data: real, visualize: 4, scale: auto}
   # Both networks' predictions again, each pixel matched within 8 px of itself, then through the left-view-guided
-  # weighted median of radius 7 (esnet.refine; px of the views the network saw; docs/benchmarks.md "Session 17").
-  real_zero_refined: {kind: evaluate, from: sf, data: real, visualize: 4, scale: auto, refine: 7, match: 8}
-  real_adapted_refined: {kind: evaluate, from: real_pre, data: real, visualize: 4, scale: auto, refine: 7, match: 8}
+  # weighted median of radius 7, both twice over (esnet.refine; px of the views the network saw;
+  # docs/benchmarks.md "Session 17", "Session 18").
+  real_zero_refined: {kind: evaluate, from: sf, data: real, visualize: 4, scale: auto, refine: 7, match: 8, passes: 2}
+  real_adapted_refined:
+    {kind: evaluate, from: real_pre, data: real, visualize: 4, scale: auto, refine: 7, match: 8, passes: 2}

@@ -19,6 +19,6 @@ stages:
   sf: {kind: train, data: "sf:train", val: "sf:test", preset: quick, iterations_per_round: 2500}
   sf_test: {kind: evaluate, from: sf, data: "sf:test", visualize: 4}
   # The same predictions refined as `orchestrate predict` does by default (esnet.refine): each pixel matched within
-  # 8 px of the prediction, then the left-view-guided weighted median sharpens the outlines (docs/benchmarks.md
-  # "Session 17"); `sf_test` stays the network's own figure.
-  sf_test_refined: {kind: evaluate, from: sf, data: "sf:test", visualize: 4, refine: 7, match: 8}
+  # 8 px of the prediction, then the left-view-guided weighted median sharpens the outlines, both twice over
+  # (docs/benchmarks.md "Session 17", "Session 18"); `sf_test` stays the network's own figure.
+  sf_test_refined: {kind: evaluate, from: sf, data: "sf:test", visualize: 4, refine: 7, match: 8, passes: 2}
