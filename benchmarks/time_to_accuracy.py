@@ -107,7 +107,7 @@ def markdown(results: list[dict], command: str, figure_path: Path) -> str:
         "`pipelines/bench/time_to_accuracy.yaml` on a fresh workspace each (world generation included in the wall).",
         "",
         "| model | wall s | final test EPE | D1-all % | bad-2 % | mask AUC | targets met "
-        "| refined (`refine: 7, match: 8`): EPE / D1-all / bad-2 |",
+        "| refined (`refine: 7, match: 8, passes: 2`): EPE / D1-all / bad-2 |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
