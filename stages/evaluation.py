@@ -87,11 +87,12 @@ def sharpen(
     the matcher's few false matches (docs/benchmarks.md, "Session 17")."""
     d, guide = disparity, torch.from_numpy(left).float() / 255
     other = torch.from_numpy(right).float() / 255 if match else None
+    reach, window = max(1, round(match / scale)), max(1, round(radius / scale))
     for _ in range(passes):
         if match:
-            d = local_match(d, guide, other, max(1, round(match / scale)))
+            d = local_match(d, guide, other, reach)
         if radius:
-            d = weighted_median(d, guide, max(1, round(radius / scale)))
+            d = weighted_median(d, guide, window)
     return d
 
 
