@@ -7,6 +7,7 @@ from torch import nn
 
 from esnet.models import StereoOutput, auto_scale, build_model, predict
 from esnet.models.blocks import IConv, cat_channels, upsample_to
+from esnet.models.inference import AUTO_TARGET
 from esnet.models.matching import FMM, MaskFMM
 
 PAPER_PARAMS = {"fadnets": 71_982_720, "esnet": 71_988_768, "esnet_m": 72_268_487}
@@ -250,14 +251,15 @@ def test_predict_at_a_scale_resizes_the_views_and_brings_the_disparity_back_in_i
 
 def test_auto_scale_brings_a_wide_cameras_disparities_to_the_training_range():
     left = right = torch.arange(512.0).expand(1, 3, 128, 512)
-    wide = _Camera(fraction=1 / 8, reference=32)  # 64 px at 512 wide, trained up to 32: half size
+    # 64 px at 512 wide, trained up to 32 / 0.65 (its disparities brought to 65 % of the range): half size
+    wide = _Camera(fraction=1 / 8, reference=32 / AUTO_TARGET)
     assert auto_scale(wide, left, right) == pytest.approx(0.5)
     # A network that saturates at 40 px underestimates: the factor is refined pass by pass towards the same 0.5.
-    capped = _Camera(fraction=1 / 8, reference=32, cap=40)
+    capped = _Camera(fraction=1 / 8, reference=32 / AUTO_TARGET, cap=40)
     assert auto_scale(capped, left, right) == pytest.approx(0.5, rel=0.05) and len(capped.widths) > 2
     pred = predict(wide, left, right, "auto").disparity  # at half size, back in input pixels
     assert torch.allclose(pred, torch.full_like(pred, 64.0))
-    like = _Camera(fraction=1 / 8, reference=56)  # a camera like the training one's stays at its own size
+    like = _Camera(fraction=1 / 8, reference=56 / AUTO_TARGET)  # a camera like the training one's stays as it is
     assert auto_scale(like, left, right) == 1.0
     with pytest.raises(ValueError, match="does not record"):
         auto_scale(_Camera(1 / 8, None), left, right)

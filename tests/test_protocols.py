@@ -304,7 +304,8 @@ def test_scale_enters_the_key_only_when_not_the_native_size_and_never_with_sgbm_
         "scale" not in native.key_fields()
         and native.key_fields() == EvaluateConfig.model_validate({**base, "scale": 1}).key_fields()
     )
-    assert EvaluateConfig.model_validate({**base, "scale": "auto"}).key_fields()["scale"] == "auto"
+    auto = EvaluateConfig.model_validate({**base, "scale": "auto"}).key_fields()
+    assert auto["scale"] == "auto" and auto["auto_target"] == 0.65  # the rule `auto` follows is part of the key
     assert EvaluateConfig.model_validate({**base, "scale": 0.5}).key_fields()["scale"] == 0.5
     for bad in (
         {"scale": 0},

@@ -27,6 +27,11 @@ class Prediction:
 # AUTO_FLOOR, and a factor of AUTO_NATIVE or more runs at the native size (a camera like the training one).
 AUTO_PASSES, AUTO_TOLERANCE, AUTO_FLOOR, AUTO_NATIVE = 4, 0.05, 0.125, 0.8
 AUTO_QUANTILE = 0.95
+# The pair's 95th percentile is brought to this fraction of the training one's, not to all of it: a network is at
+# its best well inside its range (on synthetic cameras 2x and 3x wider than the training one's, 0.65 beat 1.0 by
+# 1.6-1.7 px EPE and 0.55 and 0.75 both; on cameras like the training one's it changed nothing; docs/benchmarks.md
+# "Session 19").
+AUTO_TARGET = 0.65
 
 
 @torch.no_grad()
@@ -61,9 +66,10 @@ def predict(model: StereoNet, left: torch.Tensor, right: torch.Tensor, scale: fl
 
 
 def auto_scale(model: StereoNet, left: torch.Tensor, right: torch.Tensor) -> float:
-    """The factor that brings the pair's disparities to the network's training range: ``r / d``, where ``r`` is
-    ``model.reference_disparity`` (95 % of the training disparities lie below it) and ``d`` the 95th percentile
-    of the network's own prediction at the current factor, in pixels of the resized views. A network
+    """The factor that brings the pair's disparities well inside the network's training range: ``t r / d``, where
+    ``r`` is ``model.reference_disparity`` (95 % of the training disparities lie below it), ``t`` AUTO_TARGET
+    (0.65) and ``d`` the 95th percentile of the network's own prediction at the current factor, in pixels of the
+    resized views. A network
     underestimates disparities beyond its range, so the factor is refined by a few passes, each at the last
     factor, until it moves by less than 5 %; it stays within [0.125, 1], and 0.8 or more means the native size
     (only cameras with clearly larger disparities are resized: shrinking costs detail). ValueError when the
@@ -79,7 +85,7 @@ def auto_scale(model: StereoNet, left: torch.Tensor, right: torch.Tensor) -> flo
         d = predict(model, left, right, factor).disparity * factor  # px of the views the network saw
         sample = d.flatten()[:: max(1, d.numel() // 1_000_000)]  # torch.quantile's input has a size limit
         seen = float(torch.quantile(sample.float(), AUTO_QUANTILE))
-        new = min(1.0, max(AUTO_FLOOR, factor * ref / max(seen, 1e-3)))
+        new = min(1.0, max(AUTO_FLOOR, factor * AUTO_TARGET * ref / max(seen, 1e-3)))
         done = abs(new - factor) < AUTO_TOLERANCE * factor
         factor = new
         if done:
