@@ -255,6 +255,8 @@ class PretrainConfig(_Optimisation):
         out = super().key_fields()
         if self.proxy_loss == 0:  # photometric only: the keys stay what they were before proxies existed
             del out["proxy_loss"], out["proxy_sgbm"]
+        else:  # the checkpoint's training range grows with the proxies' since session 19: another checkpoint
+            out["range"] = "proxies"
         return out
 
     def as_round(self) -> Round:

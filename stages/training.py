@@ -81,9 +81,10 @@ def _load_upstream(model: nn.Module, ctx: StageContext, ckpt: dict) -> None:
     model.load_state_dict(ckpt["state_dict"])
 
 
-def _reference_disparity(cfg, raw, pairs: int = 64) -> float | None:
+def _reference_disparity(cfg, raw, pairs: int = 64, labels: tuple[str, str] = ("disparity", "valid")) -> float | None:
     """The 95th percentile of the disparities this stage trains on (of up to `pairs` pairs spread over the data,
-    times the zoom's geometric mean), which the checkpoint keeps for `predict(scale="auto")`."""
+    times the zoom's geometric mean), which the checkpoint keeps for `predict(scale="auto")`; `labels`: the
+    samples' disparity and mask keys (a pretrain stage's are StereoSGBM's matches, `proxy` and `proxy_valid`)."""
     picks = np.unique(np.linspace(0, len(raw) - 1, min(pairs, len(raw))).round().astype(int))
     values = []
     for i in picks:
@@ -91,7 +92,7 @@ def _reference_disparity(cfg, raw, pairs: int = 64) -> float | None:
             sample = raw[int(i)]
         except DataError:  # a bad pair is the training loop's to report or skip (`on_bad_sample`), not this one's
             continue
-        d = sample["disparity"][sample["valid"]]
+        d = sample[labels[0]][sample[labels[1]]]
         values.append(d[np.isfinite(d)])
     values = np.concatenate(values) if values else np.zeros(0, np.float32)
     if not values.size:
@@ -129,10 +130,17 @@ def run_training(
         upstream = read_checkpoint(ctx.upstream)
     if state is None and upstream is not None:
         _load_upstream(model, ctx, upstream)
+    labeled = raw if labels is None else labels(raw)
     if needs_ground_truth:
         model.reference_disparity = _reference_disparity(cfg, raw)
     elif upstream is not None:
         model.reference_disparity = upstream.get("reference_disparity")
+    if labels is not None:
+        # Adapted at this size to a camera whose matches reach further, the network's range grows with them: `auto`
+        # then runs it near the size it adapted at (session 19: the 768x384 stand-in adapted, 3.34 px at 0.7 of
+        # its size, 4.08 at 1 and 3.84 at 0.5).
+        seen = _reference_disparity(cfg, labeled, labels=("proxy", "proxy_valid"))
+        model.reference_disparity = max((r for r in (model.reference_disparity, seen) if r is not None), default=None)
     model.to(device)
     net = model
     if ctx.world_size > 1:
@@ -143,7 +151,7 @@ def run_training(
     transform = TrainTransform(cfg.crop, cfg.jitter, _kitti_rule(cfg, raw), style=cfg.jitter_style,
                                lighting=cfg.lighting, crop_top=cfg.crop_top, scale=cfg.scale)  # fmt: skip
     kept = rt.cache_mb if rt.num_workers == 0 else 0
-    data = Augmented(raw if labels is None else labels(raw), transform, cfg.on_bad_sample, cache_mb=kept)
+    data = Augmented(labeled, transform, cfg.on_bad_sample, cache_mb=kept)
     val = ctx.dataset(cfg.val) if cfg.val is not None else None
     model.per_view_norm = cfg.view_batchnorm == "per_view"
     select = _Selection(cfg, val, ctx.work_dir / BEST_CHECKPOINT) if cfg.select == "best_val" else None

@@ -291,9 +291,13 @@ def test_proxy_labels_come_from_the_images_alone_and_pretrain_learns_them(tmp_pa
               "proxy_sgbm": {"num_disparities": 64}, "loss": {"lambda_pe": 0, "lambda_sm": 0},
               **TINY, "batch_size": 4, "crop": [128, 256]}  # fmt: skip
     ctx = context(tmp_path, sf_root, "pretrain", config, name="proxy")
-    get_kind("pretrain").run(ctx)
+    result = get_kind("pretrain").run(ctx)
     curve = [v for _, k, v in ctx.metrics if k == "train/proxy_sl1"]
     assert len(curve) == 40 and np.mean(curve[-5:]) < 0.75 * np.mean(curve[:5])  # 0.66 on the reference machine
+    # The range it trained on, for `scale: auto`: the 95th percentile of the matches it was fitted to (all pairs).
+    matches = [sgbm_matches(s["left"], s["right"], num_disparities=64) for s in (raw[i] for i in range(len(raw)))]
+    seen = np.percentile(np.concatenate([d[v] for d, v in matches]), 95)
+    assert read_checkpoint(result.checkpoint)["reference_disparity"] == pytest.approx(seen, abs=1e-3)
 
 
 def test_proxy_labels_are_computed_once_per_pair_within_their_budget(monkeypatch, sf_root):
@@ -320,3 +324,4 @@ def test_pretrain_keys_hold_the_proxy_only_when_it_is_on():
     on = get_kind("pretrain").Config.model_validate({**base, "proxy_loss": 0.5}).key_fields()
     assert "proxy_loss" not in off and "proxy_sgbm" not in off  # photometric stages keep their keys
     assert on["proxy_loss"] == 0.5 and on["proxy_sgbm"]["num_disparities"] == 128
+    assert on["range"] == "proxies" and "range" not in off  # its checkpoint records the proxies' range
