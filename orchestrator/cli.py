@@ -308,12 +308,12 @@ def compare(pipelines, workspace, metrics, fmt, baseline, overrides, seeds):
               help="One PNG per pair: prediction, truth, error; esnet_m's learned vs true occlusion.")  # fmt: skip
 @click.option("--max-pairs", type=click.IntRange(1), default=None)
 @scale_option("1")
-@refine_options(0, 0, 1)
+@refine_options(0, 0, 1, False)
 @device_option
 @handles_errors
 def evaluate(
     checkpoint, method, data, protocol, json_out, save_predictions, prediction_format, visualize, max_pairs, scale,
-    refine, match, passes, device,
+    refine, match, passes, sgm, device,
 ):  # fmt: skip
     """Score a checkpoint (or, with --method sgbm, OpenCV's StereoSGBM) on a dataset with the KITTI devkit metrics
     (pooled over pairs), or with --protocol authors as the authors' code scores it."""
@@ -326,7 +326,7 @@ def evaluate(
     if method == "network":
         _check_device(device)
     report = evaluate_checkpoint(checkpoint, data, save_predictions, max_pairs, visualize, method, protocol, device,
-                                 prediction_format, scale, refine, match, passes)  # fmt: skip
+                                 prediction_format, scale, refine, match, passes, sgm)  # fmt: skip
     for k, v in report["metrics"].items():
         click.echo(f"{k:>24}  {v:.4f}")
     if json_out:
@@ -340,17 +340,17 @@ def evaluate(
 @click.option("--out", required=True, type=click.Path(dir_okay=False, path_type=Path),
               help=".pfm (float32) or .png (uint16, disparity x 256, KITTI's encoding).")  # fmt: skip
 @scale_option("auto")
-@refine_options(7, 8, 2)
+@refine_options(7, 0, 1, True)
 @device_option
 @handles_errors
-def predict(checkpoint, left, right, out, scale, refine, match, passes, device):
+def predict(checkpoint, left, right, out, scale, refine, match, passes, sgm, device):
     """Predict the disparity of one stereo pair (any size)."""
     from .evaluate import predict_pair
 
     _check_device(device)
-    d, factor = predict_pair(checkpoint, left, right, out, device, scale, refine, match, passes)
-    click.echo(f"{out}: {d.shape[1]}x{d.shape[0]}, disparity {d.min():.2f}..{d.max():.2f} px"
-               f" (scale {factor:.3g}, refine {refine}, match {match}, passes {passes})")  # fmt: skip
+    d, factor = predict_pair(checkpoint, left, right, out, device, scale, refine, match, passes, sgm)
+    click.echo(f"{out}: {d.shape[1]}x{d.shape[0]}, disparity {d.min():.2f}..{d.max():.2f} px (scale {factor:.3g}, "
+               f"refine {refine}, match {match}, passes {passes}, sgm {'on' if sgm else 'off'})")  # fmt: skip
 
 
 @main.command(name="export")

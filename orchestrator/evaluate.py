@@ -76,6 +76,7 @@ def evaluate_checkpoint(
     refine: int = 0,
     match: int = 0,
     passes: int = 1,
+    sgm: bool = False,
 ) -> dict:
     """Devkit metrics of `checkpoint` on `data`, or (method `sgbm`, no checkpoint) of OpenCV's StereoSGBM with
     esnet.classical's reference parameters; `protocol: authors` scores as the authors' code does (per pair: the
@@ -83,7 +84,8 @@ def evaluate_checkpoint(
     are `prediction_format` (`pfm`, or `kitti`: the submission layout `disp_0/NNNNNN_10.png`). `scale`: the views'
     resize factor for the network, or "auto" (esnet.models.predict); the scores are at the pairs' own size.
     `refine`, `match`, `passes`: the radius of the guided weighted median and the half-width of the local match on
-    each prediction (0: none), and how many times both run (stages.evaluation.sharpen)."""
+    each prediction (0: none), and how many times both run; `sgm`: semi-global matching first
+    (stages.evaluation.sharpen)."""
     if prediction_format not in PREDICTION_FORMATS:
         raise ValueError(f"--format {prediction_format!r}: expected one of {', '.join(PREDICTION_FORMATS)}")
     if scale != 1.0 and (method == "sgbm" or protocol == "authors"):
@@ -101,8 +103,8 @@ def evaluate_checkpoint(
         if scale == "auto" and model.reference_disparity is None:
             raise DataError(f"{checkpoint}: records no training disparity range for --scale auto; give a factor")
         produced = predictions(model, dataset, dev, max_pairs, protocol, scale)
-    if refine or match:
-        produced = refined(produced, refine, match, passes)
+    if refine or match or sgm:
+        produced = refined(produced, refine, match, passes, sgm)
     pairs, results = [], []
     total = len(dataset) if max_pairs is None else min(max_pairs, len(dataset))
     with Progress(total, f"evaluating {kind}", unit="pair") as bar:
@@ -139,10 +141,11 @@ def predict_pair(
     refine: int = 0,
     match: int = 0,
     passes: int = 1,
+    sgm: bool = False,
 ) -> tuple[np.ndarray, float]:
     """The disparity of one pair, written to `out`, and the resize factor used. `scale` "auto" falls back to the
-    native size for a checkpoint that records no training disparity range; `refine`, `match`, `passes` as in
-    evaluate_checkpoint."""
+    native size for a checkpoint that records no training disparity range; `refine`, `match`, `passes`, `sgm` as
+    in evaluate_checkpoint."""
     dev = resolve_device(device)
     retain_freed_memory()
     model = load_model(checkpoint, map_location=dev)
@@ -154,8 +157,8 @@ def predict_pair(
     if scale == "auto":
         scale = 1.0 if model.reference_disparity is None else auto_scale(model, lt, rt)
     d = predict(model, lt, rt, scale).disparity[0, 0].float().cpu()
-    if refine or match:
-        d = sharpen(d, *views, refine, match, scale, passes)
+    if refine or match or sgm:
+        d = sharpen(d, *views, refine, match, scale, passes, sgm)
     d = d.numpy()
     if out.suffix.lower() == ".png":
         write_disparity_png(out, d)

@@ -49,8 +49,9 @@ class Scale(click.ParamType):
         return factor
 
 
-def refine_options(radius: int, match: int, passes: int):
-    """--refine RADIUS, --match PX and --passes N, with these defaults (stages.evaluation.sharpen)."""
+def refine_options(radius: int, match: int, passes: int, sgm: bool):
+    """--refine RADIUS, --match PX, --passes N and --sgm/--no-sgm, with these defaults
+    (stages.evaluation.sharpen)."""
     median = click.option(
         "--refine", type=click.IntRange(0, 64), default=radius, show_default=True, metavar="RADIUS",
         help="Sharpen outlines: a weighted median guided by the left view's colours over a (2 RADIUS + 1)^2 window "
@@ -65,7 +66,12 @@ def refine_options(radius: int, match: int, passes: int):
         "--passes", type=click.IntRange(1, 4), default=passes, show_default=True, metavar="N",
         help="Run the match and the median N times, each pass on the last one's result (2 is the measured choice).",
     )  # fmt: skip
-    return lambda f: median(matched(repeated(f)))
+    semi_global = click.option(
+        "--sgm/--no-sgm", default=sgm, show_default=True,
+        help="First, semi-global matching of the views (census cost, 8 paths, left-right check); the network's "
+             "answer stands where it finds no reliable match (esnet.sgm).",
+    )  # fmt: skip
+    return lambda f: median(matched(repeated(semi_global(f))))
 
 
 def scale_option(default: str):

@@ -17,6 +17,7 @@ from esnet.metrics import DisparityMetrics, occlusion_mask_quality
 from esnet.models import auto_scale, predict
 from esnet.protocols import AUTHORS_BATCH, AuthorsMetrics, authors_geometry
 from esnet.refine import local_match, weighted_median
+from esnet.sgm import guided_sgm
 from esnet.visualize import colorize_disparity, error_map, gray, panel
 
 
@@ -78,14 +79,19 @@ def sharpen(
     match: int = 0,
     scale: float = 1.0,
     passes: int = 1,
+    sgm: bool = False,
 ) -> torch.Tensor:
     """A (H, W) prediction of the uint8 (H, W, 3) views refined (esnet.refine): first matched within `match` px
     of itself (`local_match`; 0: not), then through the weighted median guided by the left view over windows of
     `radius` (0: not), the two `passes` times over (each pass starts from the last one's result, so a pixel
     can move up to passes x match). Both are in px of the views the network saw: a pair predicted at a factor f
     is refined at its own size with match / f and radius / f. The median comes second because it also removes
-    the matcher's few false matches (docs/benchmarks.md, "Session 17")."""
+    the matcher's few false matches (docs/benchmarks.md, "Session 17"). With `sgm`, semi-global matching of the
+    views at the pair's size comes first, the prediction standing where it finds no reliable match
+    (esnet.sgm.guided_sgm; "Session 19")."""
     d, guide = disparity, torch.from_numpy(left).float() / 255
+    if sgm:
+        d = guided_sgm(d, left, right)[0]
     other = torch.from_numpy(right).float() / 255 if match else None
     reach, window = max(1, round(match / scale)), max(1, round(radius / scale))
     for _ in range(passes):
@@ -96,11 +102,13 @@ def sharpen(
     return d
 
 
-def refined(results: Iterator[PairResult], radius: int, match: int = 0, passes: int = 1) -> Iterator[PairResult]:
+def refined(
+    results: Iterator[PairResult], radius: int, match: int = 0, passes: int = 1, sgm: bool = False
+) -> Iterator[PairResult]:
     """Each result's disparity through `sharpen`."""
     for r in results:
         d = torch.from_numpy(r.disparity)
-        d = sharpen(d, r.sample["left"], r.sample["right"], radius, match, r.scale, passes)
+        d = sharpen(d, r.sample["left"], r.sample["right"], radius, match, r.scale, passes, sgm)
         yield PairResult(r.sample, d.numpy(), r.visibility, r.scale)
 
 

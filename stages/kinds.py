@@ -151,8 +151,8 @@ class Evaluate(_Kind):
                     " or give a factor, e.g. `scale: 0.5`"
                 )
             results = predictions(model, dataset, device, cfg.max_pairs, cfg.protocol, cfg.scale)
-        if cfg.refine or cfg.match:
-            results = refined(results, cfg.refine, cfg.match, cfg.passes)
+        if cfg.refine or cfg.match or cfg.sgm:
+            results = refined(results, cfg.refine, cfg.match, cfg.passes, cfg.sgm)
         folder = ctx.work_dir / "visualizations"
         factors: list[float] = []
         artifacts: list[Path] = []

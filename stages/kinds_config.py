@@ -295,6 +295,9 @@ class EvaluateConfig(_DataFields):
     # Ours: match and median this many times in all, each pass on the last one's result (docs/benchmarks.md,
     # "Session 18").
     passes: Annotated[int, Field(ge=1, le=4)] = 1
+    # Ours: before all that, semi-global matching of the views, the prediction standing where it finds no
+    # reliable match (esnet.sgm; docs/benchmarks.md "Session 19").
+    sgm: bool = False
 
     @model_validator(mode="after")
     def _sgbm_only_for_sgbm(self) -> EvaluateConfig:
@@ -326,6 +329,8 @@ class EvaluateConfig(_DataFields):
             del out["match"]
         if self.passes == 1:  # and those of one pass what they were before `passes`
             del out["passes"]
+        if not self.sgm:  # and those without semi-global matching what they were before `sgm`
+            del out["sgm"]
         return out
 
 

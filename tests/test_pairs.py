@@ -348,7 +348,7 @@ def test_evaluate_and_predict_at_a_scale_score_and_write_at_the_pairs_own_size(t
     # `predict` defaults to auto, and falls back to the native size where the checkpoint records no range.
     left, right = truth / "left" / "a.png", truth / "right" / "a.png"
     native = invoke("predict", "--checkpoint", old, left, right, "--out", tmp_path / "d.pfm")
-    assert native.exit_code == 0 and native.output.strip().endswith("(scale 1, refine 7, match 8, passes 2)"), (
+    assert native.exit_code == 0 and native.output.strip().endswith("(scale 1, refine 7, match 0, passes 1, sgm on)"), (
         native.output
     )
     assert read_pfm(tmp_path / "d.pfm").shape == (H, W)

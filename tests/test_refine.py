@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from esnet.refine import box_mean, guided_filter, local_match, shift_rows, weighted_median, zncc
+from esnet.sgm import guided_sgm
 
 
 def slow_box(x: np.ndarray, r: int) -> np.ndarray:
@@ -287,7 +288,7 @@ def test_evaluate_refine_filters_each_prediction_with_esnet_refine(tmp_path, kit
     assert bad.exit_code == 2 and "Traceback" not in bad.output
 
 
-def test_predict_refines_by_default_and_refine_0_match_0_gives_the_network_s_own_map(tmp_path, kitti_small):
+def test_predict_refines_by_default_and_no_sgm_refine_0_gives_the_network_s_own_map(tmp_path, kitti_small):
     from click.testing import CliRunner
 
     from esnet.data import read_image, read_pfm
@@ -300,15 +301,15 @@ def test_predict_refines_by_default_and_refine_0_match_0_gives_the_network_s_own
     left, right = (kitti_small / "training" / side / "000000_10.png" for side in ("image_2", "image_3"))
     runner = CliRunner()
     maps = {}
-    for args in ([], ["--refine", "0", "--match", "0"]):
+    for args in ([], ["--refine", "0", "--no-sgm"]):
         out = tmp_path / f"d{len(args)}.pfm"
         result = runner.invoke(main, ["predict", "--checkpoint", str(ckpt), str(left), str(right), "--out", str(out),
                                       "--scale", "1", *args])  # fmt: skip
         assert result.exit_code == 0, result.output
         maps[len(args)] = read_pfm(out)
-    assert result.output.strip().endswith("(scale 1, refine 0, match 0, passes 2)")
-    views = [torch.from_numpy(read_image(p)).float() / 255 for p in (left, right)]
-    expected = torch.from_numpy(maps[4])
-    for _ in range(2):  # the default: two passes of match 8, then median 7
-        expected = weighted_median(local_match(expected, *views, 8), views[0], 7)
-    assert np.allclose(maps[0], expected.numpy(), atol=1e-4)
+    assert result.output.strip().endswith("(scale 1, refine 0, match 0, passes 1, sgm off)")
+    views = [read_image(p) for p in (left, right)]
+    # the default: semi-global matching around the network's map, then the median of radius 7
+    matched = guided_sgm(torch.from_numpy(maps[3]), *views)[0]
+    expected = weighted_median(matched, torch.from_numpy(views[0]).float() / 255, 7)
+    assert np.allclose(maps[0], expected.numpy(), atol=1e-4) and not np.allclose(maps[0], maps[3], atol=0.5)

@@ -22,3 +22,6 @@ stages:
   # 8 px of the prediction, then the left-view-guided weighted median sharpens the outlines, both twice over
   # (docs/benchmarks.md "Session 17", "Session 18"); `sf_test` stays the network's own figure.
   sf_test_refined: {kind: evaluate, from: sf, data: "sf:test", visualize: 4, refine: 7, match: 8, passes: 2}
+  # As `orchestrate predict` answers by default since session 19: semi-global matching of the views around the
+  # network's map (esnet.sgm), then the median of radius 7 (docs/benchmarks.md "Session 19").
+  sf_test_sgm: {kind: evaluate, from: sf, data: "sf:test", visualize: 4, refine: 7, sgm: true}
