@@ -170,7 +170,7 @@ def guided_sgm(
     p = params or SGMParams()
     weights = np.array([0.299, 0.587, 0.114], np.float32)
     gl, gr = (np.asarray(v, np.float32) @ weights for v in (left, right))
-    h, w = gl.shape
+    w = gl.shape[1]
     d0 = prior.float().clamp(min=0)
     top = float(torch.quantile(d0.flatten()[:: max(1, d0.numel() // 100_000)], 0.995))
     disparities = int(min(w, top * 1.25 + 16))
