@@ -58,7 +58,8 @@ def run_one(arch: str, workspace: Path, overrides: list[str], keep: bool = False
         for step in sorted(history["val/epe"])
     ]  # fmt: skip
     refined = by_stage.get("sf_test_refined", {}).get("metrics") or {}
-    return {"arch": arch, "wall_s": wall, "curve": curve, "final": final["metrics"], "refined": refined,
+    sgm = by_stage.get("sf_test_sgm", {}).get("metrics") or {}
+    return {"arch": arch, "wall_s": wall, "curve": curve, "final": final["metrics"], "refined": refined, "sgm": sgm,
             "log_tail": proc.stdout[-2000:]}  # fmt: skip
 
 
@@ -107,8 +108,9 @@ def markdown(results: list[dict], command: str, figure_path: Path) -> str:
         "`pipelines/bench/time_to_accuracy.yaml` on a fresh workspace each (world generation included in the wall).",
         "",
         "| model | wall s | final test EPE | D1-all % | bad-2 % | mask AUC | targets met "
-        "| refined (`refine: 7, match: 8, passes: 2`): EPE / D1-all / bad-2 |",
-        "|---|---|---|---|---|---|---|---|",
+        "| refined (`refine: 7, match: 8, passes: 2`): EPE / D1-all / bad-2 "
+        "| predict's default (`sgm: true, refine: 7`): EPE / D1-all / bad-2 |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
         f = r["final"]
@@ -116,11 +118,12 @@ def markdown(results: list[dict], command: str, figure_path: Path) -> str:
         if r["arch"] == "esnet_m":
             met.append(f.get("mask_auc", 0) >= TARGETS["mask_auc"])
         auc = f"{f['mask_auc']:.3f}" if "mask_auc" in f else "-"
-        nan, g = float("nan"), r.get("refined") or {}
-        refined = f"{g['epe']:.3f} / {g['d1_all']:.2f} / {g['bad2']:.2f}" if g else "-"
+        nan = float("nan")
+        after = [f"{g['epe']:.3f} / {g['d1_all']:.2f} / {g['bad2']:.2f}" if g else "-"
+                 for g in (r.get("refined") or {}, r.get("sgm") or {})]  # fmt: skip
         lines.append(
             f"| {r['arch']} | {r['wall_s']:.0f} | {f.get('epe', nan):.3f} | {f.get('d1_all', nan):.2f} "
-            f"| {f.get('bad2', nan):.2f} | {auc} | {'yes' if all(met) else 'no'} | {refined} |"
+            f"| {f.get('bad2', nan):.2f} | {auc} | {'yes' if all(met) else 'no'} | {after[0]} | {after[1]} |"
         )
     lines += ["", "Learning curve (validation on the 16 test pairs during training):", ""]
     lines += ["| model | iteration | train s | EPE | D1-all % | bad-2 % | mask AUC |", "|---|---|---|---|---|---|---|"]
