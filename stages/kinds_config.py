@@ -6,8 +6,6 @@ from typing import Annotated, Literal
 
 from pydantic import Field, field_validator, model_validator
 
-from esnet.models.inference import AUTO_TARGET
-
 from .config import Crop, DataRef, LRRule, Round, StageConfig, Strict, _data_ref
 from .schedule import PRESET_FIELDS, PRESETS, preset_lr, preset_rounds
 from .traits import STAGE_KINDS
@@ -322,6 +320,8 @@ class EvaluateConfig(_DataFields):
         if self.scale == 1.0:  # and those at the native size what they were before `scale`
             del out["scale"]
         elif self.scale == "auto":  # a changed rule for `auto` is another prediction (session 19: 1.0 -> 0.65)
+            from esnet.models.inference import AUTO_TARGET  # here: configs load without torch (`orchestrate --help`)
+
             out["auto_target"] = AUTO_TARGET
         if not self.refine:  # and those unrefined what they were before `refine`
             del out["refine"]

@@ -36,7 +36,8 @@ SMOKE = ROOT / "pipelines" / "smoke"
 # world took `floors: 0.5`, and with `floors: 0` its keys are the ones before.)
 PINNED = {
     "pipelines/bench/time_to_accuracy.yaml": {"sf": "01e585adad2ea5f0", "sf_test": "5745e86f4211b211",
-                                              "sf_test_refined": "d9575ae9e913c22f"},  # session 18: + passes 2
+                                              "sf_test_refined": "d9575ae9e913c22f",  # session 18: + passes 2
+                                              "sf_test_sgm": "2ae769d6ec8cf0bb"},  # session 19
     "pipelines/demo/ds_k.yaml": {"ds": "ef3302df25185952", "k": "467d7f74702fcaff", "k_val": "f37dcdc817d68136"},
     "pipelines/demo/ds_sf_k.yaml": {"ds": "ef3302df25185952", "sf": "de35f17a5c3d140e", "k": "77cfd689eb730c17",
                                     "k_val": "3be82a465c0cb61e"},
