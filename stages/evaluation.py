@@ -87,13 +87,15 @@ def sharpen(
     can move up to passes x match). Both are in px of the views the network saw: a pair predicted at a factor f
     is refined at its own size with match / f and radius / f. The median comes second because it also removes
     the matcher's few false matches (docs/benchmarks.md, "Session 17"). With `sgm`, semi-global matching of the
-    views at the pair's size comes first, the prediction standing where it finds no reliable match
-    (esnet.sgm.guided_sgm; "Session 19")."""
+    views at the pair's size comes first (esnet.sgm.guided_sgm; "Session 19"), and the radius is then in the
+    pair's own px."""
     d, guide = disparity, torch.from_numpy(left).float() / 255
     if sgm:
         d = guided_sgm(d, left, right)[0]
     other = torch.from_numpy(right).float() / 255 if match else None
-    reach, window = max(1, round(match / scale)), max(1, round(radius / scale))
+    # The SGM's map has the pair's own detail, so the median after it works in the pair's px (768x384 stand-in,
+    # factor about 0.45: radius 7 there 0.790 px / bad-2 2.6 % against 1.019 / 6.1 at 7 / factor; "Session 19").
+    reach, window = max(1, round(match / scale)), radius if sgm else max(1, round(radius / scale))
     for _ in range(passes):
         if match:
             d = local_match(d, guide, other, reach)

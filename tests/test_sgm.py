@@ -124,3 +124,19 @@ def test_an_evaluate_stage_keys_sgm_only_when_it_is_on():
     off, on = (EvaluateConfig.model_validate({**base, "sgm": v}).key_fields() for v in (False, True))
     assert "sgm" not in off and off == EvaluateConfig.model_validate(base).key_fields()  # keys from before `sgm`
     assert on["sgm"] is True
+
+
+def test_after_the_sgm_the_median_works_in_the_pair_s_own_px():
+    from esnet.refine import weighted_median
+    from stages.evaluation import sharpen
+
+    truth = np.full((40, 80), 12.0)
+    truth[:, 40:] = 20.0
+    left, right = _views(truth)
+    prior = torch.from_numpy(truth + 1.0).float()
+    guide = torch.from_numpy(left).float() / 255
+    matched = guided_sgm(prior, left, right)[0]
+    # predicted at half size: without the SGM the radius would be 3 / 0.5 = 6 px of the pair
+    got = sharpen(prior, left, right, 3, scale=0.5, sgm=True)
+    assert torch.allclose(got, weighted_median(matched, guide, 3), atol=1e-5)
+    assert not torch.allclose(got, weighted_median(matched, guide, 6), atol=1e-3)
