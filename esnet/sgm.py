@@ -125,7 +125,8 @@ def aggregate(cost: torch.Tensor, grey: torch.Tensor, p: SGMParams) -> torch.Ten
     t_cost, t_total = cost.transpose(0, 1).contiguous(), torch.zeros(cost.shape[1], cost.shape[0], cost.shape[2])
     for down in (True, False):
         _sweep(t_cost, grey.t().contiguous(), t_total, p, down, 0)
-    return total + t_total.transpose(0, 1)
+    total += t_total.transpose(0, 1)
+    return total
 
 
 def _winner(total: torch.Tensor, p: SGMParams) -> tuple[torch.Tensor, torch.Tensor]:
@@ -177,8 +178,8 @@ def guided_sgm(
     cost = census_cost(census(gl, p.census_h, p.census_w), census(gr, p.census_h, p.census_w), disparities)
     cost = torch.from_numpy(cost)
     if p.prior:
-        distance = (torch.arange(disparities, dtype=torch.float32) - d0[..., None]).abs()
-        cost += p.prior * distance.clamp(max=p.prior_reach)
+        distance = (torch.arange(disparities, dtype=torch.float32) - d0[..., None]).abs_()
+        cost += distance.clamp_(max=p.prior_reach).mul_(p.prior)  # in place: each volume is H x W x D floats
     total = aggregate(cost, torch.from_numpy(gl), p)
     disparity, unique = _winner(total, p)
     right_d = _right_winner(total)

@@ -68,8 +68,8 @@ def refine_options(radius: int, match: int, passes: int, sgm: bool):
     )  # fmt: skip
     semi_global = click.option(
         "--sgm/--no-sgm", default=sgm, show_default=True,
-        help="First, semi-global matching of the views (census cost, 8 paths, left-right check); the network's "
-             "answer stands where it finds no reliable match (esnet.sgm).",
+        help="First, semi-global matching of the views around the network's answer (census cost, 8 paths, "
+             "left-right check; a pixel without a reliable match takes the nearest one to its left; esnet.sgm).",
     )  # fmt: skip
     return lambda f: median(matched(repeated(semi_global(f))))
 

@@ -293,8 +293,8 @@ class EvaluateConfig(_DataFields):
     # Ours: match and median this many times in all, each pass on the last one's result (docs/benchmarks.md,
     # "Session 18").
     passes: Annotated[int, Field(ge=1, le=4)] = 1
-    # Ours: before all that, semi-global matching of the views, the prediction standing where it finds no
-    # reliable match (esnet.sgm; docs/benchmarks.md "Session 19").
+    # Ours: before all that, semi-global matching of the views around the prediction; a pixel without a reliable
+    # match takes the nearest one to its left (esnet.sgm; docs/benchmarks.md "Session 19").
     sgm: bool = False
 
     @model_validator(mode="after")
