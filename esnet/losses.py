@@ -159,13 +159,16 @@ def occlusion_from_disparity(disp: Tensor, tol: float = 0.5) -> Tensor:
     return (xr < 0) | (seen > disp + tol)
 
 
-def mask_loss(mask_logits: Sequence[Tensor], occluded: Tensor, valid: Tensor | None = None) -> Tensor:
+def mask_loss(
+    mask_logits: Sequence[Tensor], occluded: Tensor, valid: Tensor | None = None, balance: bool = False
+) -> Tensor:
     """Binary cross-entropy of ESNet-M's visibility masks (logits at scales 0, 1, 2: (B,1,H/2^s,W/2^s)) against
     the true visibility, average-pooled to each scale (a soft target), mean over scales.
 
     Ours, not the paper's (which gives the mask no loss of its own): an option of the training stages, for small
     budgets where the mask would otherwise not learn occlusion. ``occluded``: bool (B,1,H,W); ``valid``: pixels
-    whose occlusion is known (default all).
+    whose occlusion is known (default all). ``balance``: weigh the occluded and the visible share of each scale's
+    pixels equally (each half of the loss), so the few occluded pixels (a few % of a frame) are not drowned out.
     """
     visible = (~_as_b1hw(occluded, "occluded").bool()).to(mask_logits[0].dtype)
     known = torch.ones_like(visible) if valid is None else _as_b1hw(valid, "valid").to(visible.dtype)
@@ -173,9 +176,16 @@ def mask_loss(mask_logits: Sequence[Tensor], occluded: Tensor, valid: Tensor | N
     for logits in mask_logits:
         size = logits.shape[-2:]
         w = F.adaptive_avg_pool2d(known, size)
-        target = F.adaptive_avg_pool2d(visible * known, size) / w.clamp_min(1e-6)
-        bce = F.binary_cross_entropy_with_logits(logits.float(), target.float(), reduction="none")
-        terms.append((bce * (w > 0.5)).sum() / (w > 0.5).sum().clamp_min(1))
+        target = (F.adaptive_avg_pool2d(visible * known, size) / w.clamp_min(1e-6)).float()
+        bce = F.binary_cross_entropy_with_logits(logits.float(), target, reduction="none")
+        keep = (w > 0.5).float()
+        if balance:
+            # A soft target is part visible, part occluded: each part takes its class's weight.
+            vis, occ = (target * keep).sum(), ((1 - target) * keep).sum()
+            weight = keep * (target / (2 * vis.clamp_min(1)) + (1 - target) / (2 * occ.clamp_min(1)))
+            terms.append((bce * weight).sum())
+        else:
+            terms.append((bce * keep).sum() / keep.sum().clamp_min(1))
     return torch.stack(terms).mean()
 
 

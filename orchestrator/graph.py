@@ -73,6 +73,8 @@ def stage_keys(spec: PipelineSpec, dataset_identity: DatasetIdentity, version: s
         if stage.checkpoint_sha256 is not None:  # `from_checkpoint:` the file's content, not its path
             upstream = "sha256:" + stage.checkpoint_sha256
         config = stage.config.key_fields()
+        if spec.model.arch != "esnet_m":  # added after mask_loss: a network without a mask keeps its keys
+            config.pop("mask_balance", None)
         known = True
         for field_name, dataset, split in spec.stage_datasets(stage):
             identity = dataset_identity(dataset, split)

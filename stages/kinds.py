@@ -63,7 +63,7 @@ class Train(_Kind):
             occluded, known = _occlusion(batch)
             if occluded is None:
                 return res.total, res.terms
-            m = mask_loss(out.mask_logits, occluded, known)
+            m = mask_loss(out.mask_logits, occluded, known, balance=cfg.mask_balance)
             return res.total + cfg.mask_loss * m, {**res.terms, "mask_bce": m.detach()}
 
         return run_training(

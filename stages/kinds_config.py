@@ -116,6 +116,8 @@ class TrainConfig(_Optimisation):
     # ESNet-M only, ours (the paper gives the mask no loss): weight of a BCE between its visibility masks and the
     # true visibility (the data's occlusion maps, else derived from dense ground truth).
     mask_loss: Annotated[float, Field(ge=0)] = 0.0
+    # With `mask_loss`: the occluded and the visible pixels each weigh half of that BCE (esnet.losses.mask_loss).
+    mask_balance: bool = False
 
     @model_validator(mode="before")
     @classmethod
@@ -138,6 +140,8 @@ class TrainConfig(_Optimisation):
 
     def key_fields(self) -> dict:
         out = super().key_fields()
+        if not self.mask_balance:  # off, the keys stay what they were before the field existed
+            del out["mask_balance"]
         if self.preset is not None:  # what the preset resolves to: a change to a preset moves its stages' keys
             out["schedule"] = {"rounds": [r.model_dump(mode="json") for r in self.resolved_rounds()],
                                "lr": self.resolved_lr()}  # fmt: skip

@@ -47,6 +47,10 @@ PRESET_FIELDS: dict[str, dict] = {
         # accuracy run, 1.5 reached 0.91 and 0.88; its EPE moved -0.19 and +0.39 px (docs/benchmarks.md,
         # "Session 11"). ESNet has no mask.
         "mask_loss": 1.5,
+        # ESNet-M: occluded and visible pixels weigh half of the mask's BCE each; occlusions are a few % of a frame.
+        # The KITTI fine-tune of the study's DS+SF+K, seed 0: mask AUC 0.848 -> 0.913, D1-all 18.98 -> 18.97 %
+        # (docs/benchmarks.md, "Session 20").
+        "mask_balance": True,
         "bn_recalibrate": 100,
         "view_batchnorm": "joint",  # what the time-to-accuracy runs measured; one pass is faster on a CPU
     },

@@ -137,6 +137,18 @@ def test_keys_change_with_results(override, first_changed):
         assert base[name] != changed[name], name
 
 
+def test_mask_balance_moves_only_the_keys_of_a_network_with_a_mask():
+    # sf_ds_k.yaml's sf stage is supervised with explicit rounds: it takes the option as a preset stage would.
+    on = ["stages.sf.mask_loss=1.5", "stages.sf.mask_balance=true"]
+    off = ["stages.sf.mask_loss=1.5"]
+    for arch, moves in (("esnet", False), ("fadnets", False), ("esnet_m", True)):
+        a = _keys("sf_ds_k.yaml", [f"model.arch={arch}", *off])
+        b = _keys("sf_ds_k.yaml", [f"model.arch={arch}", *on])
+        assert (a["sf"] != b["sf"]) is moves, arch
+        assert a["sf_pre"] == b["sf_pre"]
+    assert _keys("sf_ds_k.yaml", ["stages.sf.mask_balance=false"]) == _keys("sf_ds_k.yaml")
+
+
 def test_key_changes_with_version_and_identity():
     base = _keys("prefix_a.yaml")
     other = _keys("prefix_a.yaml", version="0.2.0")

@@ -137,6 +137,23 @@ def test_mask_loss_rewards_the_true_visibility():
     assert flat == pytest.approx(math.log(2), rel=1e-5)
 
 
+def test_balanced_mask_loss_is_the_mean_of_the_two_classes_means():
+    occluded = torch.zeros(1, 1, 32, 64, dtype=torch.bool)
+    occluded[..., 8:16] = True  # one eighth, whole 2x2 and 4x4 cells: the pooled targets stay hard
+    g = torch.Generator().manual_seed(0)
+    logits = [torch.randn(1, 1, 32 // 2**s, 64 // 2**s, generator=g) for s in range(3)]
+    by_hand = []
+    for x in logits:
+        occ = torch.nn.functional.adaptive_avg_pool2d(occluded.float(), x.shape[-2:]) > 0.5
+        bce_vis = torch.nn.functional.softplus(-x)  # -log(sigmoid(x)): the target is "visible"
+        bce_occ = torch.nn.functional.softplus(x)
+        by_hand.append(0.5 * bce_vis[~occ].mean() + 0.5 * bce_occ[occ].mean())
+    assert mask_loss(logits, occluded, balance=True) == pytest.approx(float(sum(by_hand) / 3), rel=1e-5)
+    # "Everything visible" is cheap unbalanced (the occluded eighth is outvoted) and dear balanced.
+    blind = [torch.full_like(x, 4.0) for x in logits]
+    assert mask_loss(blind, occluded) < 0.6 < 2.0 < mask_loss(blind, occluded, balance=True)
+
+
 def test_esnet_m_trains_its_mask_when_asked(tmp_path, sf_root):
     ctx = context(tmp_path, sf_root, config={**RECIPE, "mask_loss": 0.5}, arch="esnet_m")
     get_kind("train").run(ctx)
