@@ -48,8 +48,8 @@ PRESET_FIELDS: dict[str, dict] = {
         # "Session 11"). ESNet has no mask.
         "mask_loss": 1.5,
         # ESNet-M: occluded and visible pixels weigh half of the mask's BCE each; occlusions are a few % of a frame.
-        # The KITTI fine-tune of the study's DS+SF+K, seed 0: mask AUC 0.848 -> 0.913, D1-all 18.98 -> 18.97 %
-        # (docs/benchmarks.md, "Session 20").
+        # The study's SF+DS+K, three seeds on one host: mask AUC 0.835 -> 0.922 (clear), D1-all +0.5 +- 1.3 points
+        # (within the spread; docs/benchmarks.md, "Session 20").
         "mask_balance": True,
         "bn_recalibrate": 100,
         "view_batchnorm": "joint",  # what the time-to-accuracy runs measured; one pass is faster on a CPU
