@@ -73,7 +73,8 @@ def stage_keys(spec: PipelineSpec, dataset_identity: DatasetIdentity, version: s
         if stage.checkpoint_sha256 is not None:  # `from_checkpoint:` the file's content, not its path
             upstream = "sha256:" + stage.checkpoint_sha256
         config = stage.config.key_fields()
-        if spec.model.arch != "esnet_m":  # added after mask_loss: a network without a mask keeps its keys
+        # `preset: quick` brings mask_balance to every arch; it changes nothing without a mask, so those keys stay.
+        if spec.model.arch != "esnet_m":
             config.pop("mask_balance", None)
         known = True
         for field_name, dataset, split in spec.stage_datasets(stage):
