@@ -84,9 +84,11 @@ def multiscale_smooth_l1(
     *,
     weights: Sequence[float],
     max_disp: float | None = 192.0,
+    beta: float = 1.0,
     return_terms: bool = False,
 ) -> Tensor | LossOutput:
-    """Supervised loss ``L = sum_s w_s * mean_{kept pixels} smooth_l1(pr_s - gt_s)`` (torch smooth_l1, beta=1).
+    """Supervised loss ``L = sum_s w_s * mean_{kept pixels} smooth_l1(pr_s - gt_s)`` (torch smooth_l1; `beta` px,
+    the authors' 1; 0 is L1).
 
     preds: pr0..pr6, each (B,1,H/2^s,W/2^s) in full-res px (an entry may be None where its weight is 0).
     gt: (B,1,H,W) or (B,H,W) disparity in px. valid: optional bool mask of gt's shape (sparse gt, e.g. KITTI).
@@ -127,7 +129,7 @@ def multiscale_smooth_l1(
         # exact 0 that is still connected to pr (backward() works). where() keeps NaN/inf of dropped cells out of
         # both the value and the gradient.
         diff = torch.where(keep, pr - gt_s.to(pr.dtype), torch.zeros_like(pr))
-        per_px = F.smooth_l1_loss(diff, torch.zeros_like(diff), beta=1.0, reduction="none")
+        per_px = F.smooth_l1_loss(diff, torch.zeros_like(diff), beta=beta, reduction="none")
         term = per_px.sum() / keep.sum().clamp_min(1)
         terms[f"sl1_s{s}"] = term.detach()
         total = w * term if total is None else total + w * term

@@ -74,6 +74,14 @@ def test_max_disp_and_zero_gt_filtering():
     assert multiscale_smooth_l1([pr], gt, weights=[1.0], max_disp=None).item() == pytest.approx(200.0 / 3)
 
 
+def test_beta_sets_the_quadratic_zone_and_zero_is_l1():
+    gt = t([[10.0, 20.0, 30.0, 40.0]])
+    pr = t([[10.5, 23.0, 29.0, 40.0]])  # |diff| 0.5, 3, 1, 0
+    # beta 0: plain L1; beta 2: 0.5 d^2 / 2 below 2 px, d - 1 above
+    assert multiscale_smooth_l1([pr], gt, weights=[1.0], beta=0.0).item() == pytest.approx(4.5 / 4)
+    assert multiscale_smooth_l1([pr], gt, weights=[1.0], beta=2.0).item() == pytest.approx((0.0625 + 2 + 0.25) / 4)
+
+
 def test_zero_weight_scales_are_skipped():
     gt = t(GT4)
     pr0 = gt + 0.5
