@@ -32,6 +32,7 @@ from esnet.data import SceneFlow, TrainTransform, build_dataset  # noqa: E402
 from esnet.data.synthetic import generate  # noqa: E402
 from esnet.losses import mask_loss, supervised_loss  # noqa: E402
 from esnet.models import build_model, save_model  # noqa: E402
+from esnet.models.blocks import ResBlock  # noqa: E402
 from orchestrator.evaluate import parse_data  # noqa: E402
 from stages.batches import collate  # noqa: E402
 from stages.config import Round  # noqa: E402
@@ -65,6 +66,10 @@ class Recipe:
     ema: float = 0.0  # also score an exponential moving average of the weights, this decay per step (0 = none)
     scale_lo: float = 1.0  # zoom each training pair by a log-uniform factor in [scale_lo, scale_hi] (TrainTransform)
     scale_hi: float = 1.0
+    # authors (Kaiming everywhere), or any of: bilinear (the disparity upsamplings start bilinear), zerogamma (each
+    # ResBlock's last BatchNorm starts at 0, so the block starts as its shortcut), joined by +
+    init: str = "authors"
+    beta: float = 1.0  # the supervised smooth L1's quadratic zone, px (0 = L1)
 
 
 WEIGHTS = {
@@ -73,6 +78,15 @@ WEIGHTS = {
     "pr0heavy": (1.0, 0.5, 0.25, 0.125, 0.0625, 0.03, 0.015),
     "r2": (0.6, 0.32, 0.08, 0.04, 0.02, 0.01, 0.005),
 }
+
+
+def bilinear_upflow_(model: torch.nn.Module) -> None:
+    """Start every `upflow` (the learned 2x upsampling of a disparity map) as bilinear upsampling; the authors'
+    Kaiming init leaves these 16-weight kernels random, and after the time-to-accuracy run they still look it."""
+    taps = torch.tensor([0.25, 0.75, 0.75, 0.25])
+    for up in model.upflow:
+        with torch.no_grad():
+            up.weight.copy_(torch.outer(taps, taps)[None, None])
 
 
 def parse_variant(text: str) -> Recipe:
@@ -108,6 +122,15 @@ def train(r: Recipe, train_set, test_set, iterations: int, eval_every: int, seed
     torch.set_num_threads(r.threads)
     rng = np.random.default_rng(seed)
     model = build_model(r.arch, r.width)
+    for part in r.init.split("+"):
+        if part == "bilinear":
+            bilinear_upflow_(model)
+        elif part == "zerogamma":
+            for m in model.modules():
+                if isinstance(m, ResBlock):
+                    torch.nn.init.zeros_(m.bn2.weight)
+        elif part != "authors":
+            raise SystemExit(f"unknown init {part}")
     params = model.parameters()
     if r.opt == "adam":
         opt = torch.optim.Adam(params, lr=r.lr, amsgrad=True, weight_decay=r.wd)
@@ -135,7 +158,9 @@ def train(r: Recipe, train_set, test_set, iterations: int, eval_every: int, seed
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=r.amp == "bf16"):
             out = model(batch["left"], batch["right"])
             weights = schedule.weights_at(it, iterations)
-            loss = supervised_loss(list(out.disparities), batch["disparity"], batch["valid"], weights=weights)
+            loss = supervised_loss(
+                list(out.disparities), batch["disparity"], batch["valid"], weights=weights, beta=r.beta
+            )
             if r.mask and out.mask_logits is not None:
                 w = r.mask if r.mask_end < 0 else r.mask + (r.mask_end - r.mask) * it / max(1, iterations - 1)
                 loss = loss + w * mask_loss(out.mask_logits, batch["occlusion"])
