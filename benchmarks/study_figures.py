@@ -1,7 +1,7 @@
 """The figures of docs/results.md, from the panels the study's evaluate stages attached (left view, prediction,
 truth, error in the devkit's colours), side by side:
 
-    python benchmarks/study_figures.py --workspace /tmp/study5 --out docs/figures [--seed 0]
+    python benchmarks/study_figures.py --workspace /tmp/study5 --out docs/figures [--seed 0] [--only schedule]
 
 - study_esnet_sf_ds_k_kitti.png: ESNet after SF+DS+K on synthetic KITTI's first three validation pairs;
 - study_adaptation_kitti.png: the third pair, from the Scene Flow network zero-shot, after the adapting
@@ -35,14 +35,20 @@ def main() -> None:
     ap.add_argument("--workspace", type=Path, required=True)
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--seed", type=int, default=0)
+    # A workspace that reran Table III alone (docs/results.md "Session 22") has no adaptation rows.
+    ap.add_argument("--only", choices=("schedule", "adaptation"), help="write one of the two figures")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
-    first = [cv2.imread(str(p)) for p in panels(args.workspace, "study_esnet_sf_ds_k", args.seed)[:3]]
-    cv2.imwrite(str(args.out / "study_esnet_sf_ds_k_kitti.png"), cv2.hconcat(first))
+    if args.only != "adaptation":
+        first = [cv2.imread(str(p)) for p in panels(args.workspace, "study_esnet_sf_ds_k", args.seed)[:3]]
+        cv2.imwrite(str(args.out / "study_esnet_sf_ds_k_kitti.png"), cv2.hconcat(first))
+        print(f"wrote {args.out / 'study_esnet_sf_ds_k_kitti.png'}")
+    if args.only == "schedule":
+        return
     rows = ("study_esnet_sf_k0", "study_esnet_sf_kstar", "study_sgbm_k")
     third = [cv2.imread(str(panels(args.workspace, p, args.seed)[2])) for p in rows]
     cv2.imwrite(str(args.out / "study_adaptation_kitti.png"), cv2.hconcat(third))
-    print(f"wrote {args.out / 'study_esnet_sf_ds_k_kitti.png'} and {args.out / 'study_adaptation_kitti.png'}")
+    print(f"wrote {args.out / 'study_adaptation_kitti.png'}")
 
 
 if __name__ == "__main__":

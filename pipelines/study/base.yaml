@@ -1,9 +1,10 @@
 # The study's world (docs/results.md): quarter-width models on synthetic Scene Flow, DrivingStereo and KITTI,
 # run with `--seed 0 --seed 1 --seed 2`. The seed moves initialisation and data order; the worlds stay fixed.
 # Every training stage uses the product's small-budget recipe (`preset: quick`, the time-to-accuracy recipe of
-# docs/benchmarks.md) at 500 iterations per dataset and 600 at the preset's own lr for the KITTI fine-tune (session
-# 15: 200 at 5e-4 left it underfit, 20.5 -> 14.6 % D1-all on seed 0); every stage of the same data and upstream has
-# one config everywhere, so schedules share prefixes (and Table II's rows are Table III's stages).
+# docs/benchmarks.md) at 500 iterations per dataset and 1200 at the preset's own lr for the KITTI fine-tune (each
+# length was underfit: session 15's 200 -> 600 took ESNet SF+DS+K 20.5 -> 14.6 % D1-all on seed 0, session 21's
+# 600 -> 1200 took it 14.0 -> 11.8 %, ESNet-M 23.3 -> 16.7 %); every stage of the same data and upstream has one
+# config everywhere, so schedules share prefixes (and Table II's rows are Table III's stages).
 experiment: study
 seed: 0
 model: {arch: esnet, width: 0.25}

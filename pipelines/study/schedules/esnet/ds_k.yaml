@@ -4,5 +4,5 @@ name: study_esnet_ds_k
 model: {arch: esnet}
 stages:
   ds: {kind: train, data: "ds:train", preset: quick, iterations_per_round: 500}
-  k: {kind: finetune, from: ds, data: "k:train", preset: quick, iterations_per_round: 600}
+  k: {kind: finetune, from: ds, data: "k:train", preset: quick, iterations_per_round: 1200}
   k_val: {kind: evaluate, from: k, data: "k:val", visualize: 4}

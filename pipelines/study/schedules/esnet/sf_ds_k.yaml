@@ -5,5 +5,5 @@ model: {arch: esnet}
 stages:
   sf: {kind: train, data: "sf:train", preset: quick, iterations_per_round: 500}
   ds: {kind: train, from: sf, data: "ds:train", preset: quick, iterations_per_round: 500}
-  k: {kind: finetune, from: ds, data: "k:train", preset: quick, iterations_per_round: 600}
+  k: {kind: finetune, from: ds, data: "k:train", preset: quick, iterations_per_round: 1200}
   k_val: {kind: evaluate, from: k, data: "k:val", visualize: 4}

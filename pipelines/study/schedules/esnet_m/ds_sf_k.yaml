@@ -5,5 +5,5 @@ model: {arch: esnet_m}
 stages:
   ds: {kind: train, data: "ds:train", preset: quick, iterations_per_round: 500}
   sf: {kind: train, from: ds, data: "sf:train", preset: quick, iterations_per_round: 500}
-  k: {kind: finetune, from: sf, data: "k:train", preset: quick, iterations_per_round: 600}
+  k: {kind: finetune, from: sf, data: "k:train", preset: quick, iterations_per_round: 1200}
   k_val: {kind: evaluate, from: k, data: "k:val", visualize: 4}

@@ -4,5 +4,5 @@ name: study_esnet_m_sf_k
 model: {arch: esnet_m}
 stages:
   sf: {kind: train, data: "sf:train", preset: quick, iterations_per_round: 500}
-  k: {kind: finetune, from: sf, data: "k:train", preset: quick, iterations_per_round: 600}
+  k: {kind: finetune, from: sf, data: "k:train", preset: quick, iterations_per_round: 1200}
   k_val: {kind: evaluate, from: k, data: "k:val", visualize: 4}
