@@ -432,7 +432,8 @@ class Runner:
         finally:
             if sampler is not None:
                 sampler.stop()
-        wall = time.perf_counter() - started
+        # A worker's own clock: under Ray the runner's would count the wait for a free CPU as compute.
+        wall = getattr(result, "wall_s", None) or time.perf_counter() - started
         for art in result.artifacts:
             self.tracker.log_artifact(run_id, art, "visualizations")
         sha = sha256_file(result.checkpoint) if result.checkpoint else None

@@ -16,7 +16,9 @@ import json
 import os
 import signal
 import sys
+import time
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 
 import yaml
@@ -69,14 +71,24 @@ def job_context(
     )  # fmt: skip
 
 
-def read_result(sd: StageDir) -> StageResult | None:
+@dataclass
+class JobResult(StageResult):
+    """A stage's result as its worker reported it. wall_s: the seconds the worker spent on the job (its data,
+    set-up, training and evaluation), the stage's compute: the runner's own clock would add the time the job
+    waited for a Ray worker or a free CPU."""
+
+    wall_s: float | None = None
+
+
+def read_result(sd: StageDir) -> JobResult | None:
     """The result rank 0 wrote (and removes its file), or None when it wrote none."""
     path = sd.root / RESULT
     if not path.exists():
         return None
     res = json.loads(path.read_text())
     path.unlink()
-    return StageResult(Path(res["checkpoint"]) if res["checkpoint"] else None, res["metrics"], res["seconds"])
+    checkpoint = Path(res["checkpoint"]) if res["checkpoint"] else None
+    return JobResult(checkpoint, res["metrics"], res["seconds"], wall_s=res.get("wall_s"))
 
 
 class FileStop(StopFlag):
@@ -97,6 +109,7 @@ def run_job(job: Mapping, *, rank: int, world: int, stop: StopFlag, sample_syste
     sample_system: rank 0 samples this machine's system/* metrics (when the stage asks for them), as the runner
     does around a stage it runs in its own process."""
     tracker = sampler = None
+    started = time.perf_counter()
     try:
         if rank == 0:
             from .tracking import Tracker
@@ -109,7 +122,7 @@ def run_job(job: Mapping, *, rank: int, world: int, stop: StopFlag, sample_syste
         if rank == 0:
             (ctx.work_dir / RESULT).write_text(json.dumps({
                 "checkpoint": str(result.checkpoint) if result.checkpoint else None,
-                "metrics": result.metrics, "seconds": result.seconds,
+                "metrics": result.metrics, "seconds": result.seconds, "wall_s": time.perf_counter() - started,
             }))  # fmt: skip
         return 0
     except StageStopped:

@@ -116,6 +116,13 @@ def test_smoke_schedules_on_ray_equal_the_local_executor_and_overlap(tmp_path, l
     runs = stage_runs(ws)
     (a0, a1), (b0, b1) = runs[("smoke_sf_k", "k")], runs[("smoke_sf_ds_k", "ds")]
     assert a0 < b1 and b0 < a1, runs
+    # compute is the task's own time, not the runner's wait for a worker: at most the span from the task's first
+    # file (worker-0.json, written as it starts) to the stage record written after its result came back
+    for record in ray_records.values():
+        for entry in (s for s in record["stages"].values() if s["state"] == "run"):
+            sd = ws / "stages" / entry["key"]
+            span = (sd / "record.json").stat().st_mtime - (sd / "worker-0.json").stat().st_mtime
+            assert 0 < entry["spent_s"] <= span + 0.05, (entry, span)
     # a second run has nothing to do
     again = orchestrate("run", *SMOKE, *ONE_THREAD, *cluster, ws=ws)
     assert again.stdout.count("up to date, nothing to run") == 2, again.stdout
