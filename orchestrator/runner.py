@@ -432,8 +432,7 @@ class Runner:
         finally:
             if sampler is not None:
                 sampler.stop()
-        # A worker's own clock: under Ray the runner's would count the wait for a free CPU as compute.
-        wall = getattr(result, "wall_s", None) or time.perf_counter() - started
+        wall = getattr(result, "wall_s", None) or time.perf_counter() - started  # a worker's: not Ray's queue too
         for art in result.artifacts:
             self.tracker.log_artifact(run_id, art, "visualizations")
         sha = sha256_file(result.checkpoint) if result.checkpoint else None
