@@ -97,7 +97,8 @@ def main(argv=None) -> dict:
     p.add_argument("--worker", type=int, nargs=2, metavar=("BATCH", "THREADS"), help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.worker:
-        return worker(*args.worker, args.steps, tuple(args.crop), args.arch, args.width)
+        worker(*args.worker, args.steps, tuple(args.crop), args.arch, args.width)
+        return {}
     b = args.batch
     rows = {}
     (s,) = _wait([_spawn(args, b, 2)])
@@ -107,16 +108,9 @@ def main(argv=None) -> dict:
     both = _wait([_spawn(args, b, 1), _spawn(args, b, 1)])
     rows["c: 2 processes x 1 thread, at once"] = {"s_per_step": both, "samples_per_s": sum(b / s for s in both)}
     port = str(_free_port())
-    ranks = [
-        _spawn(
-            args,
-            b // 2,
-            1,
-            {"RANK": str(r), "LOCAL_RANK": str(r), "WORLD_SIZE": "2", "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": port},
-        )  # fmt: skip
-        for r in range(2)
-    ]
-    ddp = _wait(ranks)
+    rank_env = [{"RANK": str(r), "LOCAL_RANK": str(r), "WORLD_SIZE": "2", "MASTER_ADDR": "127.0.0.1",
+                 "MASTER_PORT": port} for r in range(2)]  # fmt: skip
+    ddp = _wait([_spawn(args, b // 2, 1, env) for env in rank_env])
     rows["d: DDP 2 ranks x 1 thread, batch/2 each"] = {"s_per_step": ddp, "samples_per_s": b / max(ddp)}
     base = rows["a: 1 process x 2 threads"]["samples_per_s"]
     print(f"{args.arch} width {args.width}, batch {b} of {args.crop[0]}x{args.crop[1]}, {args.steps} steps")
