@@ -20,9 +20,10 @@ def _headline_order(name: str) -> tuple[int, str]:
 
 
 def rows_for(pipelines, workspace, overrides=(), seeds=()) -> tuple[list[dict], list[str]]:
-    """One row per pipeline file. Plain: each seed's last run, its seed listed under `other_variant` where that
-    run's stage keys are not the file's as it reads now (a `run --set`, or the file edited since). With
-    `overrides`/`seeds` (as given to `run`): that variant's runs only, found by stage key."""
+    """One row per pipeline file. Plain: each seed's run of the file as it reads now; where the seed's last run
+    is another variant (a `run --set`, or the file edited since) and the file's own evaluations are not done here,
+    that last run, its seed listed under `other_variant`. With `overrides`/`seeds` (as given to `run`): that
+    variant's runs only, found by stage key."""
     from .spec import load_pipeline
 
     ws = Workspace(workspace_path(workspace))
@@ -34,8 +35,16 @@ def rows_for(pipelines, workspace, overrides=(), seeds=()) -> tuple[list[dict], 
             found = _runs(ws, [spec.with_seed(s) for s in seeds or _seeds_run(ws, spec)])
         else:
             records = [r for r in ws.pipeline_records(spec.name) if r.finished] if ws.exists else []
-            found = [(r.seed, r.metrics or {}) for r in records]
-            other = [r.seed for r in records if not _same_run(r, _keys(spec.with_seed(r.seed)))]
+            found = []
+            for r in records:
+                if _same_run(r, _keys(spec.with_seed(r.seed))):
+                    found.append((r.seed, r.metrics or {}))
+                    continue
+                # A `run --set` replaced the seed's record: the file's own run is read from its stages' records.
+                own = _runs(ws, [spec.with_seed(r.seed)])
+                found += own or [(r.seed, r.metrics or {})]
+                if not own:
+                    other.append(r.seed)
         by_seed: dict[str, dict[int, float]] = {}
         for seed, metrics in found:
             for k, v in metrics.items():
@@ -174,11 +183,6 @@ def compare_table(pipelines, workspace, metrics, fmt: str, baseline: str | None 
         w.writerows(body)
         return buf.getvalue().rstrip("\n")
     footer = totals_line(rows)
-    if fmt == "markdown":
-        lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-        lines += ["| " + " | ".join(c) + " |" for c in body]
-        return "\n".join(lines) + f"\n\n{footer}"
-
     missing = [r["pipeline"] for r in rows if not r["seeds"]]
     note = f"\n(no finished run yet for: {', '.join(missing)})" if missing else ""
     for r in rows:
@@ -186,6 +190,10 @@ def compare_table(pipelines, workspace, metrics, fmt: str, baseline: str | None 
             seeds = ", ".join(map(str, r["other_variant"]))
             note += (f"\n({r['pipeline']}: the runs of seed {seeds} are of another variant of the file, run with"
                      " --set or before an edit: give compare the same --set to pick a variant)")  # fmt: skip
+    if fmt == "markdown":  # pasted into a report, the note must travel with the table
+        lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+        lines += ["| " + " | ".join(c) + " |" for c in body]
+        return "\n".join(lines) + f"\n\n{footer}" + note
     return table([header, *body]) + f"\n{footer}" + note
 
 

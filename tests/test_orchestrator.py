@@ -291,6 +291,35 @@ def test_compare_shows_the_runs_of_the_file_as_it_reads_and_of_each_set_variant(
     table = CliRunner().invoke(main, ["compare", str(path), "-w", str(ws.root)]).output
     assert "(smoke_sf_k: the runs of seed 0, 1 are of another variant of the file" in table, table
     assert "(smoke_sf_k:" not in CliRunner().invoke(main, ["compare", str(SMOKE_SF_K), "-w", str(ws.root)]).output
+    markdown = CliRunner().invoke(main, ["compare", str(path), "-w", str(ws.root), "--format", "markdown"]).output
+    assert "(smoke_sf_k: the runs of seed 0, 1 are of another variant of the file" in markdown, markdown
+
+
+def test_a_set_run_after_the_file_leaves_the_files_row_as_it_was(tmp_path):
+    """`run --set` replaces the seed's pipeline record; plain `compare` still shows the file's own run, read from
+    its evaluate stage, and does not average the variant's figure into the file's row."""
+    from orchestrator.records import PipelineRecord, RunStatus, StageRecord
+    from orchestrator.store import Workspace
+
+    ws = Workspace(tmp_path / "w").create()
+    variant = ("stages.k.iterations_per_round=5",)
+    for seed, own in ((0, 4.0), (1, 6.0)):
+        key = keys_of(SMOKE_SF_K, seed)["k_val"]  # the file's run: its stage record stays
+        ws.stage(key).write_record(StageRecord(key=key, kind="evaluate", metrics={"epe": own}))
+        metrics = {"eval/epe": own, "compute_s": 7.0, "saved_by_reuse_s": 0.0}
+        record = PipelineRecord(status=RunStatus.FINISHED, seed=seed, keys=keys_of(SMOKE_SF_K, seed), metrics=metrics)
+        ws.write_pipeline_record("smoke_sf_k", seed, record)
+    # then seed 1 with --set: its record replaces the file's run of seed 1
+    metrics = {"eval/epe": 9.5, "compute_s": 3.0, "saved_by_reuse_s": 0.0}
+    keys = keys_of(SMOKE_SF_K, 1, variant)
+    ws.write_pipeline_record(
+        "smoke_sf_k", 1, PipelineRecord(status=RunStatus.FINISHED, seed=1, keys=keys, metrics=metrics)
+    )
+
+    args = ["compare", str(SMOKE_SF_K), "-w", str(ws.root), "--metric", "eval/epe", "--format", "json"]
+    row = json.loads(CliRunner().invoke(main, args).output)[0]
+    assert row["eval/epe"]["by_seed"] == {"0": 4.0, "1": 6.0} and row["other_variant"] == []
+    assert row["compute_s"]["by_seed"] == {"0": 7.0}  # compute belongs to a pipeline run: seed 1's was the variant's
 
 
 def test_cli_evaluate_scores_a_checkpoint_and_writes_what_was_asked(tmp_path, sf_root):
