@@ -37,14 +37,17 @@ def rows_for(pipelines, workspace, overrides=(), seeds=()) -> tuple[list[dict], 
             records = [r for r in ws.pipeline_records(spec.name) if r.finished] if ws.exists else []
             found = []
             for r in records:
-                if _same_run(r, _keys(spec.with_seed(r.seed))):
-                    found.append((r.seed, r.metrics or {}))
-                    continue
-                # A `run --set` replaced the seed's record: the file's own run is read from its stages' records.
-                own = _runs(ws, [spec.with_seed(r.seed)])
-                found += own or [(r.seed, r.metrics or {})]
-                if not own:
-                    other.append(r.seed)
+                seeded = spec.with_seed(r.seed)
+                keys = _keys(seeded)
+                metrics = r.metrics or {}
+                if not _same_run(r, keys):
+                    # A `run --set` replaced the seed's record: the file's own run is read from its stages' records.
+                    own = _from_stages(ws, seeded, keys)
+                    if own is None:
+                        other.append(r.seed)
+                    else:
+                        metrics = own
+                found.append((r.seed, metrics))
         by_seed: dict[str, dict[int, float]] = {}
         for seed, metrics in found:
             for k, v in metrics.items():
@@ -71,9 +74,6 @@ def _runs(ws: Workspace, specs) -> list[tuple[int, dict[str, float]]]:
     """(seed, final metrics) of each spec whose evaluations are done here under its own stage keys. A pipeline
     record holds only a seed's last run, so a variant run before another is read from its evaluate stages'
     records (without compute figures: those belong to a pipeline run)."""
-    from .records import PipelineRecord, StageEntry, StageState
-    from .runner import final_metrics
-
     out = []
     if not ws.exists:
         return out
@@ -83,13 +83,24 @@ def _runs(ws: Workspace, specs) -> list[tuple[int, dict[str, float]]]:
         if record is not None and record.finished and _same_run(record, keys):
             out.append((spec.seed, record.metrics or {}))
             continue
-        evals = [n for n, st in spec.stages.items() if st.kind == "evaluate"]
-        done = {n: _stage_record(ws, keys[n]) for n in evals if keys[n] is not None}
-        if evals and all(done.get(n) is not None for n in evals):
-            entries = {n: StageEntry(key=keys[n], state=StageState.DONE, metrics=done[n].metrics) for n in evals}
-            metrics = final_metrics(spec, PipelineRecord(stages=entries))
-            out.append((spec.seed, {k: v for k, v in metrics.items() if k not in ("compute_s", "saved_by_reuse_s")}))
+        metrics = _from_stages(ws, spec, keys)
+        if metrics is not None:
+            out.append((spec.seed, metrics))
     return out
+
+
+def _from_stages(ws: Workspace, spec, keys: dict[str, str | None]) -> dict[str, float] | None:
+    """The final metrics of `spec` from its evaluate stages' records under `keys`, None unless all are done."""
+    from .records import PipelineRecord, StageEntry, StageState
+    from .runner import final_metrics
+
+    evals = [n for n, st in spec.stages.items() if st.kind == "evaluate"]
+    done = {n: _stage_record(ws, keys[n]) for n in evals if keys[n] is not None}
+    if not evals or any(done.get(n) is None for n in evals):
+        return None
+    entries = {n: StageEntry(key=keys[n], state=StageState.DONE, metrics=done[n].metrics) for n in evals}
+    metrics = final_metrics(spec, PipelineRecord(stages=entries))
+    return {k: v for k, v in metrics.items() if k not in ("compute_s", "saved_by_reuse_s")}
 
 
 def _keys(spec) -> dict[str, str | None]:
