@@ -49,12 +49,20 @@ def jobs(ws: Workspace, paths, overrides, seeds, overhead: float) -> tuple[list[
     return order, upstream, seconds
 
 
+def children_of(order, upstream) -> dict[str | None, list[str]]:
+    """Each key's downstream stages in submission order (None: the stages without an upstream)."""
+    children: dict[str | None, list[str]] = {}
+    for k in order:
+        children.setdefault(upstream[k], []).append(k)
+    return children
+
+
 def simulate(order, upstream, seconds, slots: int, priority) -> float:
     """List scheduling: whenever a slot is free, the queued stage of lowest priority(key, seq) starts."""
+    children = children_of(order, upstream)
     seq = itertools.count()
-    queued = [(priority(k), next(seq), k) for k in order if upstream[k] is None]
+    queued = [(priority(k), next(seq), k) for k in children.get(None, [])]
     heapq.heapify(queued)
-    waiting = {k for k in order if upstream[k] is not None}
     running: list[tuple[float, str]] = []
     now = 0.0
     while queued or running:
@@ -62,8 +70,7 @@ def simulate(order, upstream, seconds, slots: int, priority) -> float:
             _, _, k = heapq.heappop(queued)
             heapq.heappush(running, (now + seconds[k], k))
         now, done = heapq.heappop(running)
-        for k in [k for k in order if k in waiting and upstream[k] == done]:  # in submission order
-            waiting.discard(k)
+        for k in children.get(done, []):
             heapq.heappush(queued, (priority(k), next(seq), k))
     return now
 
@@ -80,9 +87,7 @@ def main(argv=None) -> dict:
 
     order, upstream, seconds = jobs(Workspace(args.workspace), args.pipelines, args.overrides, args.seed,
                                     args.overhead)  # fmt: skip
-    children: dict[str, list[str]] = {}
-    for k, u in upstream.items():
-        children.setdefault(u, []).append(k)
+    children = children_of(order, upstream)
 
     @functools.cache
     def chain(k: str) -> float:  # this stage's seconds and the longest chain after it
@@ -96,7 +101,7 @@ def main(argv=None) -> dict:
         "floor_min": sum(seconds.values()) / args.slots / 60,
         "fifo_min": fifo / 60,
         "longest_chain_first_min": longest / 60,
-        "longest_chain_min": max(chain(k) for k in order if upstream[k] is None) / 60,
+        "longest_chain_min": max(chain(k) for k in children[None]) / 60,
     }
     print(f"{out['stages']} stages, {out['work_min']:.1f} min of work on {args.slots} slots")
     print(f"floor (work / slots)        {out['floor_min']:7.1f} min")
