@@ -7,7 +7,7 @@ from typing import Annotated, Literal
 from pydantic import Field, field_validator, model_validator
 
 from .config import Crop, DataRef, LRRule, Round, StageConfig, Strict, _data_ref
-from .schedule import PRESET_FIELDS, PRESETS, preset_lr, preset_rounds
+from .schedule import FINETUNE_PRESET_FIELDS, PRESET_FIELDS, PRESETS, preset_lr, preset_rounds
 from .traits import STAGE_KINDS
 
 Ref = Annotated[DataRef, Field(description="`name` or `name:split` of a pipeline dataset")]
@@ -175,6 +175,8 @@ class FinetuneConfig(TrainConfig):
     def _default_preset(cls, data):
         if isinstance(data, dict) and "preset" not in data and "rounds" not in data:
             data = {**data, "preset": "kitti"}
+        if isinstance(data, dict) and data.get("preset") in FINETUNE_PRESET_FIELDS:  # before TrainConfig's fields
+            data = {**FINETUNE_PRESET_FIELDS[data["preset"]], **data}
         return data
 
 

@@ -290,7 +290,11 @@ def test_quick_preset_brings_its_field_defaults_and_a_stages_own_values_win():
         "off",
         0,
     )
-    assert FinetuneConfig.model_validate({"data": "k:train", "preset": "quick"}).amp == "auto"
+    tune = FinetuneConfig.model_validate({"data": "k:train", "preset": "quick"})
+    assert tune.amp == "auto" and tune.mask_loss == 1.5  # the quick fields, and a fine-tune's crops on top
+    assert (tune.batch_size, tune.crop, quick.batch_size, quick.crop) == (4, (128, 256), 8, (64, 256))
+    own = FinetuneConfig.model_validate({"data": "k:train", "preset": "quick", "batch_size": 8, "crop": [64, 256]})
+    assert (own.batch_size, own.crop) == (8, (64, 256)) and own.key_fields() != tune.key_fields()
     # The resolved values enter the key: a different jitter is a different stage.
     assert quick.key_fields() != mine.key_fields() and quick.key_fields()["jitter"] == 0.0
 

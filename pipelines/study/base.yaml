@@ -3,7 +3,9 @@
 # Every training stage uses the product's small-budget recipe (`preset: quick`, the time-to-accuracy recipe of
 # docs/benchmarks.md) at 500 iterations per dataset and 1200 at the preset's own lr for the KITTI fine-tune (each
 # length was underfit: session 15's 200 -> 600 took ESNet SF+DS+K 20.5 -> 14.6 % D1-all on seed 0, session 21's
-# 600 -> 1200 took it 14.0 -> 11.8 %, ESNet-M 23.3 -> 16.7 %); every stage of the same data and upstream has one
+# 600 -> 1200 took it 14.0 -> 11.8 %, ESNet-M 23.3 -> 16.7 %). Since session 25 a `finetune` stage's quick preset
+# trains on batch 4 of 128x256 crops, not 8 of 64x256 (ESNet-M SF+DS+K 20.5 -> 17.0 %, three seeds; docs/results.md
+# "Session 25"); every stage of the same data and upstream has one
 # config everywhere, so schedules share prefixes (and Table II's rows are Table III's stages).
 experiment: study
 seed: 0
