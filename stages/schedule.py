@@ -59,8 +59,9 @@ PRESET_FIELDS: dict[str, dict] = {
 # What a `finetune` stage's preset brings on top of PRESET_FIELDS (a stage's own values still win). A fine-tune meets
 # a trained network with a new camera's few pairs: half the crops at twice the height (the same pixels a step, each
 # crop seeing the road's rise to the horizon) took the study's KITTI fine-tune of ESNet-M SF+DS+K from 20.5 to
-# 17.0 % D1-all (-3.5 +- 1.1 points, every seed lower, three seeds) and is ~10 % faster a step on a CPU; a network
-# trained from nothing keeps 64-high crops (docs/benchmarks.md, "Session 25" and "The levers").
+# 17.0 % D1-all (-3.5 +- 1.1 points, every seed lower, three seeds; ESNet -0.4 +- 0.6 over six pairs) at about the
+# same cost (a step at one thread: ESNet +10 %, ESNet-M -4 %). A network trained from nothing keeps 64-high crops
+# (docs/benchmarks.md, "Session 25" and "The levers").
 FINETUNE_PRESET_FIELDS: dict[str, dict] = {"quick": {"batch_size": 4, "crop": [128, 256]}}
 
 # A `pretrain` stage that starts from trained weights adapts them to new (unlabeled) images; these defaults replace

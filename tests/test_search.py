@@ -33,17 +33,18 @@ SMOKE = ROOT / "pipelines" / "smoke"
 # crops; the time-to-accuracy run is 2500 iterations since decoded samples are kept in memory; then every preset
 # stage's key took in the schedule its preset resolves to, when quick's loss weights became the paper's four
 # rounds in turn: the sf stages of the smoke pipelines, with explicit rounds, kept theirs; then the time-to-accuracy
-# world took `floors: 0.5`, and with `floors: 0` its keys are the ones before.)
+# world took `floors: 0.5`, and with `floors: 0` its keys are the ones before; then a `finetune` stage's quick
+# preset took batch 4 of 128x256 crops: the demo's `k` stages and their evaluations moved.)
 PINNED = {
     "pipelines/bench/time_to_accuracy.yaml": {"sf": "01e585adad2ea5f0", "sf_test": "5745e86f4211b211",
                                               "sf_test_refined": "d9575ae9e913c22f",  # session 18: + passes 2
                                               "sf_test_sgm": "2ae769d6ec8cf0bb"},  # session 19
-    "pipelines/demo/ds_k.yaml": {"ds": "ef3302df25185952", "k": "467d7f74702fcaff", "k_val": "f37dcdc817d68136"},
-    "pipelines/demo/ds_sf_k.yaml": {"ds": "ef3302df25185952", "sf": "de35f17a5c3d140e", "k": "77cfd689eb730c17",
-                                    "k_val": "3be82a465c0cb61e"},
+    "pipelines/demo/ds_k.yaml": {"ds": "ef3302df25185952", "k": "23c0d6a945e72791", "k_val": "f559f2c4b1bf609d"},
+    "pipelines/demo/ds_sf_k.yaml": {"ds": "ef3302df25185952", "sf": "de35f17a5c3d140e", "k": "ba19d0b16579af96",
+                                    "k_val": "fbf29adabec72d9e"},
     "pipelines/demo/sf_ds_k.yaml": {"sf_pre": "9e4c5973fa7d5ace", "sf": "9f6ee15fb78d1a6f", "ds": "3d7512af50a2ceac",
-                                    "k": "b123081f90366f8f", "k_val": "5ec740c5ecf1a4a1"},
-    "pipelines/demo/sf_k.yaml": {"sf": "95a85bf1082e00af", "k": "2cf59de38e51c8b5", "k_val": "360306ebb7906513"},
+                                    "k": "f753632c0d3362d6", "k_val": "8b10daa1bcfc92d5"},
+    "pipelines/demo/sf_k.yaml": {"sf": "95a85bf1082e00af", "k": "75036d436afa80b0", "k_val": "8f6841c0b7e17544"},
     "pipelines/demo/sgbm.yaml": {"k_val": "53af1b11c5da6ca9"},
     "pipelines/smoke/sf_ds_k.yaml": {"sf": "e261c3c60d5f158b", "ds": "d741e2448d35c695", "k": "28838dcfbf2d7a23",
                                      "k_val": "05eae5b9f43a07cc"},
