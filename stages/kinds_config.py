@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, ClassVar, Literal
 
 from pydantic import Field, field_validator, model_validator
 
@@ -118,12 +118,14 @@ class TrainConfig(_Optimisation):
     mask_loss: Annotated[float, Field(ge=0)] = 0.0
     # With `mask_loss`: the occluded and the visible pixels each weigh half of that BCE (esnet.losses.mask_loss).
     mask_balance: bool = False
+    # Per preset, what this stage kind brings on top of PRESET_FIELDS (a stage's own values still win).
+    kind_preset_fields: ClassVar[dict[str, dict]] = {}
 
     @model_validator(mode="before")
     @classmethod
     def _preset_fields(cls, data):
         if isinstance(data, dict) and data.get("preset") in PRESET_FIELDS:
-            data = {**PRESET_FIELDS[data["preset"]], **data}
+            data = {**PRESET_FIELDS[data["preset"]], **cls.kind_preset_fields.get(data["preset"], {}), **data}
             if data["preset"] == "kitti" and data.get("val") is not None and "select" not in data:
                 data["select"] = "best_val"  # kitti_finetune.py hands on best.tar, the best validation epoch
         return data
@@ -170,13 +172,13 @@ class TrainConfig(_Optimisation):
 class FinetuneConfig(TrainConfig):
     """`train` with the KITTI preset by default."""
 
+    kind_preset_fields = FINETUNE_PRESET_FIELDS
+
     @model_validator(mode="before")
     @classmethod
     def _default_preset(cls, data):
         if isinstance(data, dict) and "preset" not in data and "rounds" not in data:
             data = {**data, "preset": "kitti"}
-        if isinstance(data, dict) and data.get("preset") in FINETUNE_PRESET_FIELDS:  # before TrainConfig's fields
-            data = {**FINETUNE_PRESET_FIELDS[data["preset"]], **data}
         return data
 
 
